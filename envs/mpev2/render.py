@@ -1,0 +1,126 @@
+"""Rendering: ``rgb_array`` frames of a world, and GIF / MP4 writers.
+
+Frames are drawn with numpy only (no display, no pygame): a white canvas showing
+``[-1.25 B, 1.25 B]^2`` so that agents outside the play area stay visible, the play area
+``[-B, B]^2`` as a grey square, every present entity as a disc coloured by its type, and a
+black ring around entities that entered mid-episode (thick for the first 10 steps after
+entering). A bar along the top shows the episode's progress ``t / t_max``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from mpev2.core import Scenario, World
+
+#: Colours per type index (agents blue, then red, green, amber).
+PALETTE = np.array([[52, 101, 164], [204, 0, 0], [78, 154, 6], [237, 160, 0]], dtype=np.uint8)
+VIEW = 1.25  # visible half-width in units of B
+FRESH_STEPS = 10
+
+
+def render_world(world: World, scenario: Scenario, *, size: int = 400) -> np.ndarray:
+    """One ``(size, size, 3)`` uint8 frame of the current world state."""
+    img = np.full((size, size, 3), 255, dtype=np.uint8)
+    half = VIEW * scenario.bound
+    scale = size / (2 * half)
+
+    def px(v: np.ndarray) -> np.ndarray:
+        return (v + half) * scale
+
+    lo, hi = int(px(-scenario.bound)), min(int(px(scenario.bound)), size - 1)
+    top, bottom = size - 1 - hi, size - 1 - lo
+    grey = (170, 170, 170)
+    img[[top, bottom], lo : hi + 1] = grey
+    img[top : bottom + 1, [lo, hi]] = grey
+    yy, xx = np.mgrid[0:size, 0:size]
+    for slot in np.flatnonzero(world.present):
+        cx, cy = px(world.pos[slot])
+        cy = size - 1 - cy
+        r = max(world.radius[slot] * scale, 3.0)
+        box = (slice(max(int(cy - r - 4), 0), int(cy + r + 5)), slice(max(int(cx - r - 4), 0), int(cx + r + 5)))
+        d2 = (xx[box] - cx) ** 2 + (yy[box] - cy) ** 2
+        tile = img[box]
+        tile[d2 <= r * r] = PALETTE[world.type_of[slot] % len(PALETTE)]
+        entered = world.spawn_step[slot]
+        if entered >= 0:
+            ring = 2.5 if world.t - entered <= FRESH_STEPS else 1.2
+            tile[(d2 > (r + 0.5) ** 2) & (d2 <= (r + 0.5 + ring) ** 2)] = 0
+    progress = int(size * min(world.t / scenario.t_max, 1.0))
+    img[:4, :progress] = [90, 90, 90]
+    return img
+
+
+def write_animation(frames: Sequence[np.ndarray], path: str | os.PathLike, *, fps: int = 10) -> Path:
+    """Write frames to ``.gif`` (Pillow) or ``.mp4`` (imageio-ffmpeg); atomic (temp + rename)."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in (".gif", ".mp4"):
+        raise ValueError(f"Animation path must end in .gif or .mp4, got {str(path)!r}")
+    if not frames:
+        raise ValueError("No frames to write")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        if suffix == ".gif":
+            from PIL import Image
+
+            images = [Image.fromarray(f) for f in frames]
+            images[0].save(tmp, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+        else:
+            try:
+                import imageio.v2 as imageio
+            except ImportError as e:  # pragma: no cover - depends on the install
+                raise RuntimeError("Writing .mp4 needs imageio and imageio-ffmpeg; write a .gif instead") from e
+            imageio.mimwrite(tmp, list(frames), fps=fps)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def rollout_frames(
+    env: str, domain: str = "ood2", *, seed: int = 0, policy: str = "random", evaluation: bool = True
+) -> list[np.ndarray]:
+    """Frames of one episode with ``policy`` ``"random"`` or ``"heuristic"``."""
+    from mpev2.heuristics import POLICIES, heuristic_actions
+    from mpev2.pettingzoo_env import parallel_env
+
+    if policy not in POLICIES:
+        raise ValueError(f"Unknown policy {policy!r}; allowed: {list(POLICIES)}")
+    par = parallel_env(env, domain, evaluation=evaluation, render_mode="rgb_array")
+    obs, _ = par.reset(seed=seed)
+    for aid in par.possible_agents:
+        par.action_space(aid).seed(seed)
+    frames = [par.render()]
+    while par.agents:
+        if policy == "random":
+            actions = {a: par.action_space(a).sample() for a in par.agents}
+        else:
+            actions = heuristic_actions(env, {a: obs[a] for a in par.agents})
+        obs, *_ = par.step(actions)
+        frames.append(par.render())
+    return frames
+
+
+def demo(env: str, argv: Sequence[str] | None = None) -> Path:
+    """Entry point of ``python -m mpev2.scenarios.<env>``: write a GIF of one rollout."""
+    from mpev2.domains import DOMAINS
+
+    p = argparse.ArgumentParser(description=f"Render one MPEv2 {env} rollout to a GIF/MP4.")
+    p.add_argument("--domain", default="ood2", choices=DOMAINS)
+    p.add_argument("--policy", default="random", choices=("random", "heuristic"))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=f"{env}.gif")
+    args = p.parse_args(argv)
+    out = write_animation(rollout_frames(env, args.domain, seed=args.seed, policy=args.policy), args.out)
+    print(f"wrote {out}")
+    return out
