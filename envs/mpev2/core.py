@@ -365,8 +365,13 @@ class Simulation:
         self._leaving: list[int] = []
         sc.reset(w, rng)
 
+    def acting_agents(self) -> np.ndarray:
+        """Agent slots that act in the next step (present and not leaving), in slot order."""
+        agents = self.world.slots(0)
+        return np.setdiff1d(agents, self._leaving) if self._leaving else agents
+
     def step(self, actions: np.ndarray) -> StepResult:
-        """Apply actions of the present agents (slot order), advance, then add/remove entities.
+        """Apply actions of :meth:`acting_agents` (in that order), advance, add/remove entities.
 
         Entities scheduled to leave at step ``t`` are still in the observation of step ``t``
         (their last) and are removed before the physics of step ``t + 1``.
@@ -399,7 +404,7 @@ class Simulation:
             else:
                 staying = np.setdiff1d(w.slots(l), self._leaving)
                 self._leaving.append(int(rng.choice(staying)))
-        left = [s for s in self._leaving if w.type_of[s] == 0]
+        left = sorted(s for s in self._leaving if w.type_of[s] == 0)
         return StepResult(reward, entered, left, w.t >= self.t_max)
 
 

@@ -60,7 +60,7 @@ def resolve_capacity(env: str, domain: Domain, max_entities: int | Mapping[str, 
         if not isinstance(cap[t], int) or cap[t] < need:
             raise ValueError(
                 f"max_entities[{t!r}]={cap[t]!r} is too small: domain {domain.name!r} can spawn {need} "
-                f"{t} entities in one episode"
+                f"{t} entities in one episode; allowed: an int >= {need}"
             )
     return cap
 
@@ -136,9 +136,8 @@ class MPEv2ParallelEnv(ParallelEnv):
     def step(self, actions: Mapping[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
         if not self.agents:
             raise RuntimeError("step() called on a finished episode; call reset() first")
-        present = self._present_ids()
-        acts = np.zeros(len(present), dtype=np.int64)
         index = self._index
+        acts = np.zeros(len(index), dtype=np.int64)
         for aid, a in actions.items():
             i = index.get(aid)
             if i is None:
@@ -171,16 +170,14 @@ class MPEv2ParallelEnv(ParallelEnv):
         pass
 
     # ------------------------------------------------------------------ helpers
-    def _present_ids(self) -> list[str]:
-        return [self.possible_agents[s] for s in self.sim.world.slots(0)]
-
     def _observe(self) -> tuple[dict[str, dict], dict]:
         w, sim = self.sim.world, self.sim
         ents, mask, state, smask = w.observe()
         slots = w.slots(0)
         last = sim.last_action[slots - w.offsets[0]]
         ids = [self.possible_agents[s] for s in slots]
-        self._index = {aid: i for i, aid in enumerate(ids)}
+        # Position of each acting agent in the action array of the next step.
+        self._index = {self.possible_agents[s]: i for i, s in enumerate(sim.acting_agents())}
         et = w.entity_type
         obs = {
             aid: {

@@ -1,0 +1,42 @@
+"""Render one MPEv2 episode to a GIF or MP4.
+
+    python scripts/render.py --env tag --domain ood2 --out tag.gif [--policy random|heuristic]
+                             [--seed 0] [--train-window] [--fps 10]
+
+Uses the evaluation entry window (entities enter in ``[10, t_max - 10)``) unless
+``--train-window``. Entities that entered mid-episode are drawn with a black ring.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "envs"))  # run from a checkout too
+
+import mpev2  # noqa: E402
+from mpev2.heuristics import POLICIES  # noqa: E402
+from mpev2.render import rollout_frames, write_animation  # noqa: E402
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--env", required=True, choices=mpev2.ENVS)
+    p.add_argument("--domain", default="ood2", choices=mpev2.DOMAINS)
+    p.add_argument("--out", required=True, help="output path ending in .gif or .mp4")
+    p.add_argument("--policy", default="random", choices=POLICIES)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--train-window", action="store_true", help="entry steps from [0, t_max)")
+    p.add_argument("--fps", type=int, default=10)
+    args = p.parse_args(argv)
+    if not args.out.lower().endswith((".gif", ".mp4")):
+        p.error(f"--out must end in .gif or .mp4, got {args.out!r}")
+    frames = rollout_frames(args.env, args.domain, seed=args.seed, policy=args.policy, evaluation=not args.train_window)
+    out = write_animation(frames, args.out, fps=args.fps)
+    print(f"wrote {out} ({len(frames)} frames, {args.env} {args.domain}, {args.policy} policy)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
