@@ -10,7 +10,7 @@ import pytest
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import mpev2  # noqa: E402
+import mpev2
 
 PAIRS = list(itertools.product(mpev2.ENVS, mpev2.DOMAINS))
 

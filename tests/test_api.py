@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import warnings
 
+import mpev2
 import numpy as np
 import pytest
 from conftest import PAIRS, pair_id, random_episode
-from pettingzoo.test import parallel_api_test, parallel_seed_test
-
-import mpev2
 from mpev2 import Keys
+from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 
 @pytest.mark.parametrize("pair", PAIRS, ids=pair_id)

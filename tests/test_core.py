@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
+import mpev2
 import numpy as np
 import pytest
-
-import mpev2
 from mpev2 import Keys
 from mpev2.core import (
     CONTACT_FORCE,
@@ -81,7 +80,7 @@ def test_boundary_positions_on_the_square():
 def test_capacity_exceeded_names_type():
     w = world(EntityType("agent"), caps={"agent": 2})
     w.spawn(0, np.zeros((2, 2)))
-    with pytest.raises(ValueError, match="'agent'.*2 slots"):
+    with pytest.raises(ValueError, match=r"'agent'.*2 slots"):
         w.spawn(0, np.zeros((1, 2)))
 
 

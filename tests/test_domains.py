@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
+import mpev2
 import numpy as np
 import pytest
 from conftest import PAIRS, pair_id
-
-import mpev2
 from mpev2.core import EVAL_WINDOW_MARGIN
 from mpev2.domains import DOMAIN_TABLE
 
@@ -133,7 +132,7 @@ def test_leaving_agent_terminated_once_and_never_back():
         n_target = []
         while env.agents:
             actions = dict.fromkeys(env.agents, 1)
-            obs, rew, term, trunc, infos = env.step(actions)
+            obs, rew, term, _, infos = env.step(actions)
             assert not (gone & set(obs)), "an agent came back"
             done = {a for a, d in term.items() if d}
             assert set(rew) == set(obs) and done <= set(obs)  # last observation and a reward

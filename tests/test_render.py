@@ -7,12 +7,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import mpev2
 import numpy as np
 import pytest
-from PIL import Image
-
-import mpev2
 from mpev2.render import PALETTE, write_animation
+from PIL import Image
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
 
@@ -71,7 +70,17 @@ def test_render_script_writes_gif(tmp_path, capsys):
 @pytest.mark.parametrize("env_name", ["spread", "guard"])
 def test_scenario_module_runs_on_its_own(tmp_path, env_name):
     out = tmp_path / f"{env_name}.gif"
-    cmd = [sys.executable, "-W", "error", "-m", f"mpev2.scenarios.{env_name}", "--out", str(out), "--policy", "heuristic"]
+    cmd = [
+        sys.executable,
+        "-W",
+        "error",
+        "-m",
+        f"mpev2.scenarios.{env_name}",
+        "--out",
+        str(out),
+        "--policy",
+        "heuristic",
+    ]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert out.exists() and "wrote" in done.stdout

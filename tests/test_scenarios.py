@@ -8,10 +8,9 @@ from __future__ import annotations
 
 import math
 
+import mpev2
 import numpy as np
 import pytest
-
-import mpev2
 from mpev2.heuristics import heuristic_actions
 
 

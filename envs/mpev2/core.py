@@ -55,6 +55,7 @@ DEFAULT_RADIUS = 0.05
 ACTION_DIRECTIONS = np.array([[0, 0], [-1, 0], [1, 0], [0, -1], [0, 1]], dtype=np.float64)
 N_ACTIONS = len(ACTION_DIRECTIONS)
 
+
 class Keys:
     """Observation keys of the entity-observation contract (use these, not string literals)."""
 
@@ -228,9 +229,7 @@ class World:
     def _refresh(self) -> None:
         """Recompute the cached index arrays; composition changes are rare, steps are not."""
         c = self.n_slots
-        self.by_type = [
-            np.flatnonzero(self.present[o : o + k]) + o for o, k in zip(self.offsets, self.caps)
-        ]
+        self.by_type = [np.flatnonzero(self.present[o : o + k]) + o for o, k in zip(self.offsets, self.caps)]
         self.counts = np.array([len(s) for s in self.by_type], dtype=np.int64)
         self._moving = np.flatnonzero(self.present & self.movable)
         self._colliding = np.flatnonzero(self.present & self.collide)
@@ -327,9 +326,7 @@ class Simulation:
             ``[0, t_max)``.
     """
 
-    def __init__(
-        self, scenario: Scenario, domain: Domain, capacity: Mapping[str, int], *, evaluation: bool
-    ) -> None:
+    def __init__(self, scenario: Scenario, domain: Domain, capacity: Mapping[str, int], *, evaluation: bool) -> None:
         self.scenario = scenario
         self.domain = domain
         self.evaluation = evaluation

@@ -114,12 +114,8 @@ DOMAIN_TABLE: Mapping[str, Mapping[str, Domain]] = MappingProxyType(
                 {"agent": (1, 3), "adversary": (1, 3), "target": (1, 2), "decoy": (1, 2)},
                 {"agent": 1, "adversary": 1, "target": 1, "decoy": 1},
             ),
-            "ood1": Domain(
-                "ood1", _ADVERSARY_INIT_OOD, {"agent": (1, 2), "adversary": 0, "target": 1, "decoy": 1}
-            ),
-            "ood2": Domain(
-                "ood2", _ADVERSARY_INIT_OOD, {"agent": 0, "adversary": (1, 2), "target": 1, "decoy": 1}
-            ),
+            "ood1": Domain("ood1", _ADVERSARY_INIT_OOD, {"agent": (1, 2), "adversary": 0, "target": 1, "decoy": 1}),
+            "ood2": Domain("ood2", _ADVERSARY_INIT_OOD, {"agent": 0, "adversary": (1, 2), "target": 1, "decoy": 1}),
         },
         "guard": _two_type("target", other_in=(1, 2), other_ood=4, agents_ood1=(1, 3)),
         "repel": _two_type("adversary", other_in=(1, 3), other_ood=5, agents_ood1=(1, 2)),

@@ -80,6 +80,9 @@ def write_animation(frames: Sequence[np.ndarray], path: str | os.PathLike, *, fp
             except ImportError as e:  # pragma: no cover - depends on the install
                 raise RuntimeError("Writing .mp4 needs imageio and imageio-ffmpeg; write a .gif instead") from e
             imageio.mimwrite(tmp, list(frames), fps=fps)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the file normal permissions
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

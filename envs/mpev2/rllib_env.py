@@ -59,6 +59,15 @@ class MPEv2Env(MultiAgentEnv):
         self.render_mode = self.par_env.render_mode
 
     @property
+    def n_train(self) -> dict[str, int]:
+        """In-domain maximum per entity type (FlickerFusion's ``N_train``)."""
+        return self.par_env.n_train
+
+    @property
+    def entity_type_names(self) -> tuple[str, ...]:
+        return self.par_env.sim.world.type_names
+
+    @property
     def sim(self):
         """The underlying :class:`mpev2.core.Simulation` (world state, schedule)."""
         return self.par_env.sim
