@@ -1,4 +1,8 @@
-"""rllib_ff: FlickerFusion and QMIX on Ray RLlib over MPEv2.
+"""rllib_ff: QMIX (and FlickerFusion) on Ray RLlib's new API stack, over MPEv2.
+
+- ``QMIX``, ``QMIXConfig``: QMIX over a dynamic agent set (``rllib_ff.qmix``);
+- ``evaluate(checkpoint, env, domain, episodes=15, seed=0)``: greedy team returns of a
+  checkpoint's agent module in any MPEv2 domain (``rllib_ff.evaluation``).
 
 Importing the package registers the ``"mpev2/<env>"`` env ids with ``ray.tune``.
 """
@@ -7,4 +11,9 @@ from __future__ import annotations
 
 from mpev2 import register_rllib_envs
 
+from rllib_ff.evaluation import EvalResult, evaluate
+from rllib_ff.qmix.qmix import QMIX, QMIXConfig
+
 register_rllib_envs()
+
+__all__ = ["QMIX", "EvalResult", "QMIXConfig", "evaluate"]

@@ -1,0 +1,144 @@
+"""Greedy evaluation of a trained agent module in any domain, with fixed seeds.
+
+``rllib_ff.evaluate(checkpoint, env, domain, episodes=15, seed=0)`` restores the agent RLModule
+alone from an algorithm checkpoint (no env runners, no learner) and runs ``episodes`` episodes
+of the env in ``domain`` with the evaluation entry window. Episode ``i`` is reset with seed
+``seed + i``, actions are greedy (``forward_inference``), every agent's GRU state starts fresh
+when it appears, and all present agents are batched into one forward pass per step. Returns
+are *team* returns (the env's ``team_return`` info, one shared reward per step; the paper's
+metric), not sums over agents.
+
+The same loop backs ``QMIX.evaluate()``. An optional ``obs_transform(obs_batch, rng)`` runs on
+the stacked observations before the module (FlickerFusion's entity dropout plugs in here).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from mpev2.pettingzoo_env import TEAM_RETURN
+from ray.rllib.core import COMPONENT_LEARNER, COMPONENT_LEARNER_GROUP, COMPONENT_RL_MODULE
+from ray.rllib.core.columns import Columns
+from ray.rllib.core.rl_module.rl_module import RLModule
+
+from rllib_ff.qmix.constants import AGENT_MODULE
+
+ObsTransform = Callable[[dict[str, np.ndarray], np.random.Generator], dict[str, np.ndarray]]
+
+
+@dataclass
+class EvalResult:
+    """Per-episode team returns of one evaluation and their summary."""
+
+    env: str
+    domain: str
+    seed: int
+    returns: list[float] = field(default_factory=list)
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.returns))
+
+    @property
+    def std(self) -> float:
+        return float(np.std(self.returns))
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "env": self.env,
+            "domain": self.domain,
+            "seed": self.seed,
+            "episodes": len(self.returns),
+            "team_return_mean": self.mean,
+            "team_return_std": self.std,
+            "team_return_min": float(np.min(self.returns)),
+            "team_return_max": float(np.max(self.returns)),
+            "team_returns": list(self.returns),
+        }
+
+
+def agent_module_path(checkpoint: str | os.PathLike) -> Path:
+    """Where an algorithm checkpoint keeps the agent RLModule."""
+    path = Path(checkpoint) / COMPONENT_LEARNER_GROUP / COMPONENT_LEARNER / COMPONENT_RL_MODULE / AGENT_MODULE
+    if not path.is_dir():
+        raise FileNotFoundError(f"No agent module under {str(path)!r}: is {str(checkpoint)!r} an rllib_ff checkpoint?")
+    return path
+
+
+def load_agent_module(checkpoint: str | os.PathLike) -> RLModule:
+    """Restore only the agent RLModule of a checkpoint (for evaluation)."""
+    module = RLModule.from_checkpoint(agent_module_path(checkpoint))
+    module.eval()
+    return module
+
+
+def run_episodes(
+    module: RLModule,
+    env_factory: Callable[[], Any],
+    *,
+    episodes: int,
+    seed: int,
+    obs_transform: ObsTransform | None = None,
+) -> list[float]:
+    """Team returns of ``episodes`` greedy episodes; episode ``i`` is reset with ``seed + i``."""
+    if not isinstance(episodes, int) or episodes <= 0:
+        raise ValueError(f"episodes must be a positive int, got {episodes!r}")
+    env = env_factory()
+    rng = np.random.default_rng(seed)
+    init = {k: torch.as_tensor(v) for k, v in module.get_initial_state().items()}
+    returns = []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        hidden: dict[str, dict[str, torch.Tensor]] = {}
+        info: Mapping = {}
+        done = False
+        while not done:
+            ids = list(obs)
+            keys = obs[ids[0]].keys()
+            stacked = {k: np.stack([obs[a][k] for a in ids]) for k in keys}
+            if obs_transform is not None:
+                stacked = obs_transform(stacked, rng)
+            batch = {
+                Columns.OBS: {k: torch.from_numpy(v).unsqueeze(1) for k, v in stacked.items()},
+                Columns.STATE_IN: {k: torch.stack([hidden.get(a, {}).get(k, init[k]) for a in ids]) for k in init},
+            }
+            with torch.no_grad():
+                out = module.forward_inference(batch)
+            actions = out[Columns.ACTIONS].reshape(len(ids)).tolist()
+            state_out = out[Columns.STATE_OUT]
+            hidden = {a: {k: state_out[k][j] for k in state_out} for j, a in enumerate(ids)}
+            obs, _, terms, truncs, infos = env.step(dict(zip(ids, actions)))
+            if infos:
+                info = next(iter(infos.values()))
+            done = bool(terms.get("__all__") or truncs.get("__all__"))
+        returns.append(float(info[TEAM_RETURN]))
+    if hasattr(env, "close"):
+        env.close()
+    return returns
+
+
+def evaluate(
+    checkpoint: str | os.PathLike,
+    env: str,
+    domain: str,
+    episodes: int = 15,
+    seed: int = 0,
+    *,
+    obs_transform: ObsTransform | None = None,
+) -> EvalResult:
+    """Evaluate a checkpoint's agent module on MPEv2 ``env`` in ``domain`` (see module docstring)."""
+    import mpev2
+
+    module = load_agent_module(checkpoint)
+
+    def factory() -> Any:
+        return mpev2.MPEv2Env({"env": env, "domain": domain, "evaluation": True})
+
+    returns = run_episodes(module, factory, episodes=episodes, seed=seed, obs_transform=obs_transform)
+    return EvalResult(env, domain, seed, returns)

@@ -1,0 +1,24 @@
+"""QMIX RLModules: the shared recurrent agent network (MLP / attention backbone) and the mixers.
+
+See :mod:`rllib_ff.modules.agent` and :mod:`rllib_ff.modules.mixer` for ``model_config`` keys
+and batch shapes.
+"""
+
+from __future__ import annotations
+
+from rllib_ff.modules.agent import BACKBONES, HIDDEN_STATE, QF_PREDS, RESETS, QMIXAgentModule
+from rllib_ff.modules.mixer import HYPERNET_ACTIVATIONS, MIXERS, MixerModule, QMixer, VDNMixer, state_features
+
+__all__ = [
+    "BACKBONES",
+    "HIDDEN_STATE",
+    "HYPERNET_ACTIVATIONS",
+    "MIXERS",
+    "QF_PREDS",
+    "RESETS",
+    "MixerModule",
+    "QMIXAgentModule",
+    "QMixer",
+    "VDNMixer",
+    "state_features",
+]

@@ -1,0 +1,303 @@
+"""The shared QMIX agent network as an RLlib (new API stack) ``TorchRLModule``.
+
+One :class:`QMIXAgentModule` is shared by all agents (parameter sharing). It reads the
+entity-observation dict of the env <-> algorithm contract (``mpev2.core``, DESIGN.md) and
+outputs one Q-value per discrete action, through a GRU cell that carries the agent's memory.
+
+``model_config`` keys
+---------------------
+- ``backbone``: ``"mlp"`` (default) or ``"attention"``.
+- ``hidden_dim``: int > 0, width of every hidden layer and of the GRU state (default 64).
+- ``type_caps``: list[int], required: the number of rows of every entity-type block of
+  ``entities`` (in type order); must sum to ``E``.
+- ``n_train``: list[int], one per type, required for ``"mlp"``: the MLP reads only the first
+  ``n_train[l]`` rows of block ``l`` (``0 <= n_train[l] <= type_caps[l]``, ``n_train[0] >= 1``
+  since the agent's own row is row 0). Ignored by ``"attention"``.
+- ``n_heads``: int > 0, attention heads (``"attention"`` only, default 4); ``hidden_dim`` must
+  be divisible by it.
+
+Unknown keys (e.g. RLlib's ``DefaultModelConfig`` fields merged in by an algorithm config)
+are ignored.
+
+Networks
+--------
+- ``mlp``: ``x = concat(first n_train[l] rows of every block l (rows with entity_mask == 0
+  zeroed), flattened, last_action) -> Linear(hidden) -> ReLU -> GRUCell(hidden) -> Linear(A)``.
+- ``attention``: ``token = Linear(F, hidden) -> ReLU -> Linear(hidden, hidden)`` per entity
+  row; one multi-head attention layer in which the agent's own token (row 0) queries all rows
+  (rows with ``entity_mask == 0`` get no weight; row 0 always counts as present); then
+  ``concat(attention output, own token, last_action) -> Linear(hidden) -> ReLU -> GRUCell ->
+  Linear(A)``. No parameter depends on ``E``, so one module runs with any number of entities.
+
+Batches
+-------
+- ``compute_q_values(batch)`` / ``forward_train`` / ``forward_target``: ``batch[Columns.OBS]``
+  is a dict of tensors ``[B, T, ...]``; ``batch[Columns.STATE_IN] = {HIDDEN_STATE: [B, H]}``
+  (optional: missing means the initial state); optional ``batch[RESETS]`` ``[B, T]`` bool:
+  where True the hidden state is re-initialised to the initial state *before* step ``t``
+  (a newly appearing agent starts fresh). Returns ``{QF_PREDS: [B, T, A],
+  Columns.STATE_OUT: {HIDDEN_STATE: [B, H]}}``. The per-row encoding runs batched over all
+  ``T``; only the GRU is unrolled step by step.
+- ``forward_inference`` / ``forward_exploration`` (env runners): obs ``[B, 1, ...]`` and
+  ``STATE_IN`` ``{HIDDEN_STATE: [B, H]}``; returns ``{Columns.ACTIONS: [B, 1] int64,
+  Columns.STATE_OUT: {HIDDEN_STATE: [B, H]}}``. The actions keep the time axis because RLlib's
+  default module-to-env piece ``RemoveSingleTsTimeRankFromBatch`` squeezes axis 0 of every
+  per-agent item of a stateful module (all columns except ``STATE_OUT``).
+
+Exploration is epsilon-greedy with ``self.epsilon``, a plain float attribute (not a buffer,
+so RLlib's weight sync never overwrites it); set it from the algorithm's schedule.
+
+Target networks (``TargetNetworkAPI``) are created by ``make_target_networks()``, which the
+owning Learner calls after building its optimizers (as RLlib's ``DQNLearner.build`` does), so
+the frozen copies are never given to an optimizer. They are excluded from inference-only
+modules and from ``get_state(inference_only=True)`` (``InferenceOnlyAPI``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import gymnasium as gym
+import torch
+from mpev2 import Keys
+from ray.rllib.algorithms.dqn.dqn_learner import QF_PREDS
+from ray.rllib.core.columns import Columns
+from ray.rllib.core.learner.utils import make_target_network
+from ray.rllib.core.rl_module.apis import InferenceOnlyAPI, QNetAPI, TargetNetworkAPI
+from ray.rllib.core.rl_module.torch import TorchRLModule
+from ray.rllib.utils.annotations import override
+from ray.rllib.utils.typing import NetworkType
+from torch import nn
+
+__all__ = ["BACKBONES", "HIDDEN_STATE", "QF_PREDS", "RESETS", "QMIXAgentModule"]
+
+#: Key of the GRU hidden state in ``STATE_IN`` / ``STATE_OUT`` / ``get_initial_state()``.
+HIDDEN_STATE = "h"
+#: Optional batch key ``[B, T]`` bool: re-initialise the hidden state before step ``t``.
+RESETS = "resets"
+#: Allowed ``model_config["backbone"]`` values.
+BACKBONES = ("mlp", "attention")
+
+_DEFAULT_HIDDEN_DIM = 64
+_DEFAULT_N_HEADS = 4
+
+
+def _int_list(cfg: Mapping[str, Any], key: str, *, length: int | None = None) -> list[int]:
+    value = cfg.get(key)
+    if value is None:
+        raise ValueError(f"model_config[{key!r}] is required: a list of ints, one per entity type")
+    try:
+        out = [int(v) for v in value]
+    except TypeError as e:
+        raise ValueError(f"model_config[{key!r}] must be a list of ints, got {value!r}") from e
+    if any(o != v for o, v in zip(out, value, strict=True)):
+        raise ValueError(f"model_config[{key!r}] must be a list of ints, got {value!r}")
+    if not out:
+        raise ValueError(f"model_config[{key!r}] must not be empty")
+    if length is not None and len(out) != length:
+        raise ValueError(f"model_config[{key!r}] must have one entry per entity type ({length}), got {value!r}")
+    return out
+
+
+def _positive_int(cfg: Mapping[str, Any], key: str, default: int) -> int:
+    value = cfg.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise ValueError(f"model_config[{key!r}] must be an int > 0, got {value!r}")
+    return value
+
+
+class _MLPEncoder(nn.Module):
+    """Flattened first-``n_train`` rows per block ++ last action -> Linear -> ReLU."""
+
+    def __init__(self, rows: Sequence[int], n_features: int, n_actions: int, hidden_dim: int) -> None:
+        super().__init__()
+        # Non-persistent: an index, not a weight (never synced, never checkpointed).
+        self.register_buffer("rows", torch.as_tensor(list(rows), dtype=torch.long), persistent=False)
+        self.fc = nn.Linear(len(rows) * n_features + n_actions, hidden_dim)
+
+    def forward(self, entities: torch.Tensor, mask: torch.Tensor, last_action: torch.Tensor) -> torch.Tensor:
+        rows = entities.index_select(-2, self.rows) * mask.index_select(-1, self.rows).unsqueeze(-1)
+        x = torch.cat([rows.flatten(-2), last_action], dim=-1)
+        return torch.relu(self.fc(x))
+
+
+class _AttentionEncoder(nn.Module):
+    """Per-row token MLP, own token (row 0) attends over present rows, then Linear -> ReLU."""
+
+    def __init__(self, n_features: int, n_actions: int, hidden_dim: int, n_heads: int) -> None:
+        super().__init__()
+        self.token = nn.Sequential(nn.Linear(n_features, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim))
+        self.attn = nn.MultiheadAttention(hidden_dim, n_heads, batch_first=True)
+        self.fc = nn.Linear(2 * hidden_dim + n_actions, hidden_dim)
+
+    def forward(self, entities: torch.Tensor, mask: torch.Tensor, last_action: torch.Tensor) -> torch.Tensor:
+        lead = entities.shape[:-2]
+        n_rows = entities.shape[-2]
+        # Zero absent rows too, so junk (even inf/nan) in padding can never leak through.
+        tokens = self.token(entities * mask.unsqueeze(-1))  # [..., E, H]
+        tokens = tokens.reshape(-1, n_rows, tokens.shape[-1])
+        ignore = ~mask.reshape(-1, n_rows)
+        # The own row always counts as present (also guards all-padding learner rows against NaN).
+        ignore[:, 0] = False
+        own = tokens[:, :1]
+        att, _ = self.attn(own, tokens, tokens, key_padding_mask=ignore, need_weights=False)
+        x = torch.cat([att[:, 0], own[:, 0], last_action.reshape(-1, last_action.shape[-1])], dim=-1)
+        return torch.relu(self.fc(x)).reshape(*lead, -1)
+
+
+class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI):
+    """Shared recurrent Q-network over entity observations (see the module docstring)."""
+
+    #: Epsilon of epsilon-greedy exploration; a plain attribute (never synced as a weight).
+    epsilon: float = 0.0
+
+    @override(TorchRLModule)
+    def setup(self) -> None:
+        cfg: Mapping[str, Any] = self.model_config or {}
+        obs_space = self.observation_space
+        if not isinstance(obs_space, gym.spaces.Dict) or Keys.ENTITIES not in obs_space.spaces:
+            raise ValueError(
+                f"QMIXAgentModule needs a Dict observation space with keys {list(Keys.ALL)}, got {obs_space}"
+            )
+        if not isinstance(self.action_space, gym.spaces.Discrete):
+            raise ValueError(f"QMIXAgentModule needs a Discrete action space, got {self.action_space}")
+        n_rows, n_features = (int(d) for d in obs_space[Keys.ENTITIES].shape)
+        n_actions = int(self.action_space.n)
+        last_action_shape = tuple(obs_space[Keys.LAST_ACTION].shape)
+        if last_action_shape != (n_actions,):
+            raise ValueError(f"obs {Keys.LAST_ACTION!r} must have shape ({n_actions},), got {last_action_shape}")
+
+        backbone = cfg.get("backbone", "mlp")
+        if backbone not in BACKBONES:
+            raise ValueError(f"model_config['backbone'] must be one of {BACKBONES}, got {backbone!r}")
+        hidden_dim = _positive_int(cfg, "hidden_dim", _DEFAULT_HIDDEN_DIM)
+        type_caps = _int_list(cfg, "type_caps")
+        if any(c < 1 for c in type_caps) or sum(type_caps) != n_rows:
+            raise ValueError(
+                f"model_config['type_caps'] must be ints >= 1 summing to the {n_rows} entity rows of the "
+                f"observation space, got {type_caps}"
+            )
+
+        self.backbone: str = backbone
+        self.hidden_dim: int = hidden_dim
+        self.n_actions: int = n_actions
+        self.type_caps: list[int] = type_caps
+        self.epsilon = 0.0
+
+        if backbone == "mlp":
+            n_train = _int_list(cfg, "n_train", length=len(type_caps))
+            if any(not 0 <= n <= c for n, c in zip(n_train, type_caps, strict=True)) or n_train[0] < 1:
+                raise ValueError(
+                    f"model_config['n_train'] must satisfy 0 <= n_train[l] <= type_caps[l] = {type_caps} and "
+                    f"n_train[0] >= 1 (the own row), got {n_train}"
+                )
+            self.n_train: list[int] | None = n_train
+            offsets = [sum(type_caps[:l]) for l in range(len(type_caps))]
+            rows = [o + i for o, n in zip(offsets, n_train, strict=True) for i in range(n)]
+            encoder: nn.Module = _MLPEncoder(rows, n_features, n_actions, hidden_dim)
+        else:
+            n_heads = _positive_int(cfg, "n_heads", _DEFAULT_N_HEADS)
+            if hidden_dim % n_heads:
+                raise ValueError(
+                    f"model_config['hidden_dim'] ({hidden_dim}) must be divisible by model_config['n_heads'] "
+                    f"({n_heads})"
+                )
+            self.n_train = None
+            encoder = _AttentionEncoder(n_features, n_actions, hidden_dim, n_heads)
+
+        #: The sub-networks: encoder (per step, batched over T), GRU cell, Q head.
+        self.nets = nn.ModuleDict(
+            {"encoder": encoder, "gru": nn.GRUCell(hidden_dim, hidden_dim), "head": nn.Linear(hidden_dim, n_actions)}
+        )
+
+    # ------------------------------------------------------------------ state
+    @override(TorchRLModule)
+    def get_initial_state(self) -> dict[str, torch.Tensor]:
+        return {HIDDEN_STATE: torch.zeros(self.hidden_dim, dtype=torch.float32)}
+
+    # ------------------------------------------------------------------ core unroll
+    def _unroll(self, nets: nn.ModuleDict, batch: Mapping[str, Any]) -> dict[str, Any]:
+        obs = batch[Columns.OBS]
+        entities = obs[Keys.ENTITIES].float()
+        mask = obs[Keys.ENTITY_MASK] != 0
+        last_action = obs[Keys.LAST_ACTION].float()
+        if entities.dim() != 4:
+            raise ValueError(f"obs {Keys.ENTITIES!r} must be [B, T, E, F], got shape {tuple(entities.shape)}")
+        b, t = entities.shape[:2]
+
+        x = nets["encoder"](entities, mask, last_action)  # [B, T, H], all steps at once
+        h0 = torch.zeros(b, self.hidden_dim, dtype=x.dtype, device=x.device)
+        state_in = batch.get(Columns.STATE_IN)
+        h = h0 if not state_in else state_in[HIDDEN_STATE].to(dtype=x.dtype, device=x.device)
+        resets = batch.get(RESETS)
+        if resets is not None:
+            resets = (resets != 0).to(x.device).unsqueeze(-1)  # [B, T, 1]
+        gru = nets["gru"]
+        hs = []
+        for i in range(t):
+            if resets is not None:
+                h = torch.where(resets[:, i], h0, h)
+            h = gru(x[:, i], h)
+            hs.append(h)
+        q = nets["head"](torch.stack(hs, dim=1))  # [B, T, A]
+        return {QF_PREDS: q, Columns.STATE_OUT: {HIDDEN_STATE: h}}
+
+    # ------------------------------------------------------------------ QNetAPI
+    @override(QNetAPI)
+    def compute_q_values(self, batch: dict[str, Any]) -> dict[str, Any]:
+        return self._unroll(self.nets, batch)
+
+    # ------------------------------------------------------------------ forward passes
+    @override(TorchRLModule)
+    def _forward_inference(self, batch: dict[str, Any], **kwargs: Any) -> dict[str, Any]:
+        with torch.no_grad():
+            out = self.compute_q_values(batch)
+        return {Columns.ACTIONS: out[QF_PREDS].argmax(dim=-1), Columns.STATE_OUT: out[Columns.STATE_OUT]}
+
+    @override(TorchRLModule)
+    def _forward_exploration(self, batch: dict[str, Any], **kwargs: Any) -> dict[str, Any]:
+        with torch.no_grad():
+            out = self.compute_q_values(batch)
+            q = out[QF_PREDS]
+            actions = q.argmax(dim=-1)
+            eps = float(self.epsilon)
+            if eps > 0.0:
+                random_actions = torch.randint(0, self.n_actions, actions.shape, device=q.device)
+                explore = torch.rand(actions.shape, device=q.device) < eps
+                actions = torch.where(explore, random_actions, actions)
+        return {Columns.ACTIONS: actions, Columns.STATE_OUT: out[Columns.STATE_OUT]}
+
+    @override(TorchRLModule)
+    def _forward_train(self, batch: dict[str, Any], **kwargs: Any) -> dict[str, Any]:
+        return self.compute_q_values(batch)
+
+    # ------------------------------------------------------------------ TargetNetworkAPI
+    @override(TargetNetworkAPI)
+    def make_target_networks(self) -> None:
+        self._target_nets = nn.ModuleDict({name: make_target_network(net) for name, net in self.nets.items()})
+
+    @override(TargetNetworkAPI)
+    def get_target_network_pairs(self) -> list[tuple[NetworkType, NetworkType]]:
+        target = self._require_targets()
+        return [(self.nets[name], target[name]) for name in self.nets]
+
+    @override(TargetNetworkAPI)
+    def forward_target(self, batch: dict[str, Any], **kwargs: Any) -> dict[str, Any]:
+        target = self._require_targets()
+        with torch.no_grad():
+            return self._unroll(target, batch)
+
+    def _require_targets(self) -> nn.ModuleDict:
+        target = getattr(self, "_target_nets", None)
+        if target is None:
+            raise RuntimeError(
+                "QMIXAgentModule has no target networks: call make_target_networks() first (the Learner does "
+                "this in build())"
+            )
+        return target
+
+    # ------------------------------------------------------------------ InferenceOnlyAPI
+    @override(InferenceOnlyAPI)
+    def get_non_inference_attributes(self) -> list[str]:
+        return ["_target_nets"]

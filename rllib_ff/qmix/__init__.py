@@ -1,0 +1,7 @@
+"""QMIX on RLlib's new API stack: config + algorithm (``qmix.py``), framework-free learner logic
+(``qmix_learner.py``), the torch learner (``torch/``), episode -> joint arrays conversion
+(``episodes.py``) and the whole-episode replay (``replay.py``)."""
+
+from rllib_ff.qmix.qmix import QMIX, QMIXConfig
+
+__all__ = ["QMIX", "QMIXConfig"]

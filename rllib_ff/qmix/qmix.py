@@ -1,0 +1,449 @@
+"""QMIX (Rashid et al. 2018) on RLlib's new API stack, over a dynamic agent set.
+
+``QMIXConfig().environment("mpev2/spread").env_runners(...).training(...)``, then
+``config.build_algo()``, ``algo.train()``, ``algo.evaluate()``.
+
+One shared agent RLModule (``AGENT_MODULE``: MLP or attention backbone with a GRU) acts for
+every agent; the mixer (``MIXER_MODULE``) is a learner-only module. Each ``training_step``:
+
+1. samples whole episodes on the env runner(s) with epsilon-greedy exploration, converts each
+   finished ``MultiAgentEpisode`` once into time-aligned joint arrays *on the runner* and ships
+   only numpy arrays back;
+2. adds them to the episode replay (capacity in episodes);
+3. once the replay holds ``train_batch_size`` episodes, runs ``num_updates_per_iteration``
+   updates on batches of ``train_batch_size`` episodes (double-Q 1-step TD, RMSprop, gradient
+   clipping) and copies the target networks every ``target_network_update_freq`` episodes;
+4. broadcasts the new weights and the scheduled epsilon.
+
+Training knobs follow RLlib's DQN names where one exists: ``lr``, ``gamma``, ``double_q``,
+``grad_clip``, ``epsilon`` (``[[env_step, value], ...]``, piecewise linear),
+``target_network_update_freq`` (in episodes here, as in the paper), ``replay_buffer_config``
+(``{"capacity": <episodes>}``), ``train_batch_size`` (episodes per update).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from ray.rllib.algorithms.algorithm import Algorithm
+from ray.rllib.algorithms.algorithm_config import AlgorithmConfig, NotProvided
+from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
+from ray.rllib.core.rl_module.rl_module import RLModuleSpec
+from ray.rllib.env.env_context import EnvContext
+from ray.rllib.utils.annotations import override
+from ray.rllib.utils.metrics import (
+    ENV_RUNNER_RESULTS,
+    ENV_RUNNER_SAMPLING_TIMER,
+    EPISODE_RETURN_MEAN,
+    EVALUATION_RESULTS,
+    LEARNER_RESULTS,
+    LEARNER_UPDATE_TIMER,
+    NUM_ENV_STEPS_SAMPLED_LIFETIME,
+    NUM_EPISODES,
+    SYNCH_WORKER_WEIGHTS_TIMER,
+    TIMERS,
+)
+
+from rllib_ff.contract import EnvInfo, check_spaces, inspect_env
+from rllib_ff.modules import MixerModule, QMIXAgentModule
+from rllib_ff.qmix.constants import (
+    AGENT_MODULE,
+    BACKBONES,
+    EPSILON,
+    HYPERNET_ACTIVATIONS,
+    MIXER_MODULE,
+    MIXERS,
+    NUM_TARGET_UPDATES,
+    REPLAY_EPISODES,
+    TEAM_RETURN_MEAN,
+    TEAM_RETURN_STD,
+)
+from rllib_ff.qmix.episodes import episode_to_arrays, team_return
+from rllib_ff.qmix.replay import EpisodeReplayBuffer
+
+MPEV2_PREFIX = "mpev2/"
+QMIX_STATE = "qmix"
+TEAM_RETURNS = "team_returns"
+
+
+def policy_mapping_fn(agent_id: Any, episode: Any = None, **kwargs: Any) -> str:
+    """Every agent maps to the one shared agent module (parameter sharing)."""
+    return AGENT_MODULE
+
+
+def piecewise_linear(schedule: Sequence[Sequence[float]], t: float) -> float:
+    """Value of a ``[[t0, v0], [t1, v1], ...]`` schedule at ``t`` (held constant outside)."""
+    ts, vs = zip(*schedule)
+    return float(np.interp(t, ts, vs))
+
+
+class QMIXConfig(AlgorithmConfig):
+    """Configuration of :class:`QMIX` (defaults: SPEC.md section 6, the paper's appendix)."""
+
+    def __init__(self, algo_class: type | None = None) -> None:
+        super().__init__(algo_class=algo_class or QMIX)
+        # Runs: one remote runner sampling 8 envs; evaluation builds its own runner.
+        self.num_env_runners = 1
+        self.num_envs_per_env_runner = 8
+        self.num_episodes_per_sample = None  # None: num_envs_per_env_runner per runner
+        # Training (RLlib DQN names where one exists).
+        self.lr = 5e-4
+        self.gamma = 0.99
+        self.double_q = True
+        self.grad_clip = 10.0
+        self.grad_clip_by = "global_norm"
+        self.epsilon = [[0, 1.0], [500_000, 0.05]]
+        self.target_network_update_freq = 200  # episodes
+        self.replay_buffer_config = {"capacity": 5000}  # episodes
+        self.train_batch_size = 32  # episodes per update
+        self.num_updates_per_iteration = 1
+        self.rmsprop_alpha = 0.99
+        self.rmsprop_eps = 1e-5
+        # Model.
+        self.backbone = "mlp"
+        self.hidden_dim = 64
+        self.n_heads = 4
+        self.mixer = "qmix"
+        self.mixing_embed_dim = 32
+        self.hypernet_embed_dim = 128
+        self.hypernet_activation = "abs"
+        self.n_train: Mapping[str, int] | Sequence[int] | None = None
+        # Checkpoints: like RLlib's DQN, the replay is not stored unless asked (it is large).
+        self.store_buffer_in_checkpoints = False
+        # Evaluation: greedy, in the env's evaluation entry window.
+        self.evaluation_duration = 15
+        self.evaluation_duration_unit = "episodes"
+        self.evaluation_config = {"explore": False}
+        self.policies = {AGENT_MODULE}
+        self.policy_mapping_fn = policy_mapping_fn
+        self._env_info: EnvInfo | None = None
+
+    @override(AlgorithmConfig)
+    def training(
+        self,
+        *,
+        double_q: bool | None = NotProvided,
+        epsilon: Sequence[Sequence[float]] | None = NotProvided,
+        target_network_update_freq: int | None = NotProvided,
+        num_updates_per_iteration: int | None = NotProvided,
+        num_episodes_per_sample: int | None = NotProvided,
+        rmsprop_alpha: float | None = NotProvided,
+        rmsprop_eps: float | None = NotProvided,
+        backbone: str | None = NotProvided,
+        hidden_dim: int | None = NotProvided,
+        n_heads: int | None = NotProvided,
+        mixer: str | None = NotProvided,
+        mixing_embed_dim: int | None = NotProvided,
+        hypernet_embed_dim: int | None = NotProvided,
+        hypernet_activation: str | None = NotProvided,
+        n_train: Mapping[str, int] | Sequence[int] | None = NotProvided,
+        store_buffer_in_checkpoints: bool | None = NotProvided,
+        **kwargs: Any,
+    ) -> QMIXConfig:
+        """Set QMIX's knobs (and AlgorithmConfig's: ``lr``, ``gamma``, ``grad_clip``,
+        ``train_batch_size`` (episodes), ``replay_buffer_config={"capacity": episodes}``)."""
+        super().training(**kwargs)
+        for name, value in locals().items():
+            if name not in ("self", "kwargs", "__class__") and value is not NotProvided:
+                setattr(self, name, value)
+        return self
+
+    # ------------------------------------------------------------------ validation
+    @override(AlgorithmConfig)
+    def validate(self) -> None:
+        super().validate()
+        self._validate_qmix()
+
+    def _validate_qmix(self) -> None:
+        def choice(field: str, allowed: Sequence[str]) -> None:
+            if getattr(self, field) not in allowed:
+                raise ValueError(
+                    f"QMIXConfig.{field}={getattr(self, field)!r} is not allowed; allowed: {list(allowed)}"
+                )
+
+        def positive(field: str, value: Any = None, *, integer: bool = True) -> None:
+            v = getattr(self, field) if value is None else value
+            ok = isinstance(v, int) and not isinstance(v, bool) if integer else isinstance(v, (int, float))
+            if not ok or v <= 0:
+                kind = "a positive int" if integer else "a positive number"
+                raise ValueError(f"QMIXConfig.{field} must be {kind}, got {v!r}")
+
+        choice("backbone", BACKBONES)
+        choice("mixer", MIXERS)
+        choice("hypernet_activation", HYPERNET_ACTIVATIONS)
+        for field in ("hidden_dim", "n_heads", "mixing_embed_dim", "hypernet_embed_dim", "train_batch_size"):
+            positive(field)
+        for field in ("target_network_update_freq", "num_updates_per_iteration"):
+            positive(field)
+        if self.num_episodes_per_sample is not None:
+            positive("num_episodes_per_sample")
+        positive("lr", integer=False)
+        if not 0.0 <= self.gamma <= 1.0:
+            raise ValueError(f"QMIXConfig.gamma must be in [0, 1], got {self.gamma!r}")
+        if self.grad_clip is not None:
+            positive("grad_clip", integer=False)
+        if self.backbone == "attention" and self.hidden_dim % self.n_heads:
+            raise ValueError(f"QMIXConfig.hidden_dim={self.hidden_dim} must be divisible by n_heads={self.n_heads}")
+        capacity = (self.replay_buffer_config or {}).get("capacity")
+        positive("replay_buffer_config['capacity']", capacity)
+        extra = set(self.replay_buffer_config) - {"capacity"}
+        if extra:
+            raise ValueError(f"QMIXConfig.replay_buffer_config: unknown key(s) {sorted(extra)}; allowed: ['capacity']")
+        if not self.epsilon or any(len(p) != 2 for p in self.epsilon):
+            raise ValueError(f"QMIXConfig.epsilon must be a schedule [[env_step, value], ...], got {self.epsilon!r}")
+        steps = [p[0] for p in self.epsilon]
+        if steps != sorted(steps) or any(not 0.0 <= p[1] <= 1.0 for p in self.epsilon):
+            raise ValueError(f"QMIXConfig.epsilon needs increasing steps and values in [0, 1], got {self.epsilon!r}")
+        if self.env is None:
+            raise ValueError("QMIXConfig.env is not set: call .environment('mpev2/<env>') or pass an env class")
+        if self.num_learners > 0:
+            raise ValueError("QMIXConfig.num_learners must be 0 (one local learner) in this version")
+        self.env_info()  # checks the observation contract
+
+    def env_info(self) -> EnvInfo:
+        """:class:`EnvInfo` of the configured env (built once, checked against the contract)."""
+        if self._env_info is None:
+            env = make_env(self.env, self.env_config)
+            try:
+                self._env_info = inspect_env(env, n_train=self.n_train)
+            finally:
+                if hasattr(env, "close"):
+                    env.close()
+        return self._env_info
+
+    # ------------------------------------------------------------------ modules
+    @override(AlgorithmConfig)
+    def get_multi_rl_module_spec(
+        self, *, env: Any = None, spaces: Mapping | None = None, inference_only: bool = False, **kwargs: Any
+    ) -> MultiRLModuleSpec:
+        info = self.env_info()
+        obs_space, act_space = info.observation_space, info.action_space
+        if spaces and AGENT_MODULE in spaces:
+            obs_space, act_space = spaces[AGENT_MODULE]
+        check_spaces(obs_space, act_space)
+        specs = {
+            AGENT_MODULE: RLModuleSpec(
+                module_class=QMIXAgentModule,
+                observation_space=obs_space,
+                action_space=act_space,
+                inference_only=inference_only,
+                model_config=self.agent_model_config(),
+            )
+        }
+        if not inference_only:
+            specs[MIXER_MODULE] = RLModuleSpec(
+                module_class=MixerModule,
+                observation_space=obs_space,
+                action_space=act_space,
+                learner_only=True,
+                model_config=self.mixer_model_config(),
+            )
+        return MultiRLModuleSpec(rl_module_specs=specs)
+
+    @override(AlgorithmConfig)
+    def get_default_rl_module_spec(self) -> RLModuleSpec:
+        return RLModuleSpec(module_class=QMIXAgentModule, model_config=self.agent_model_config())
+
+    def agent_model_config(self) -> dict[str, Any]:
+        info = self.env_info()
+        return {
+            "backbone": self.backbone,
+            "hidden_dim": self.hidden_dim,
+            "n_heads": self.n_heads,
+            "type_caps": list(info.type_caps),
+            "n_train": list(info.n_train),
+        }
+
+    def mixer_model_config(self) -> dict[str, Any]:
+        info = self.env_info()
+        return {
+            "mixer": self.mixer,
+            "n_agents": info.n_agents,
+            "state_dim": info.n_entities * info.n_features,
+            "mixing_embed_dim": self.mixing_embed_dim,
+            "hypernet_embed_dim": self.hypernet_embed_dim,
+            "hypernet_activation": self.hypernet_activation,
+        }
+
+    @override(AlgorithmConfig)
+    def get_default_learner_class(self) -> type:
+        from rllib_ff.qmix.torch.qmix_torch_learner import QMIXTorchLearner
+
+        return QMIXTorchLearner
+
+    @property
+    def episodes_per_sample(self) -> int:
+        """Episodes collected per runner per training step."""
+        return self.num_episodes_per_sample or self.num_envs_per_env_runner
+
+
+def make_env(env: Any, env_config: Mapping | None) -> Any:
+    """Instantiate ``env`` (a registered id or a class) the way an env runner would."""
+    from ray.tune.registry import ENV_CREATOR, _global_registry
+
+    ctx = EnvContext(dict(env_config or {}), worker_index=0)
+    if isinstance(env, str):
+        if not _global_registry.contains(ENV_CREATOR, env):
+            raise ValueError(
+                f"QMIXConfig.env={env!r} is not a registered env id; register it with ray.tune.register_env "
+                "(MPEv2 ids 'mpev2/<env>' are registered by `import rllib_ff`) or pass the env class"
+            )
+        return _global_registry.get(ENV_CREATOR, env)(ctx)
+    if callable(env):
+        return env(ctx)
+    raise ValueError(f"QMIXConfig.env must be a registered env id or a MultiAgentEnv class, got {env!r}")
+
+
+def _sample_arrays(runner: Any, *, num_episodes: int, explore: bool, epsilon: float, agent_ids: Sequence[str]):
+    """Runs on an env runner: sample whole episodes, convert each once, return numpy only."""
+    runner.module[AGENT_MODULE].epsilon = epsilon
+    episodes = runner.sample(num_episodes=num_episodes, explore=explore)
+    arrays = [episode_to_arrays(ep, agent_ids=agent_ids) for ep in episodes if ep.is_done]
+    return arrays, runner.get_metrics()
+
+
+class QMIX(Algorithm):
+    """QMIX over a dynamic agent set (see the module docstring)."""
+
+    @classmethod
+    @override(Algorithm)
+    def get_default_config(cls) -> QMIXConfig:
+        return QMIXConfig()
+
+    @override(Algorithm)
+    def setup(self, config: AlgorithmConfig) -> None:
+        super().setup(config)
+        cfg: QMIXConfig = self.config
+        self.env_info = cfg.env_info()
+        self.replay = EpisodeReplayBuffer(cfg.replay_buffer_config["capacity"], seed=cfg.seed)
+        self._episodes_at_last_target_update = 0
+        self._num_target_updates = 0
+
+    @override(Algorithm)
+    def _create_local_replay_buffer_if_necessary(self, config: Any) -> None:
+        # Our replay of whole joint episodes lives in setup(); RLlib's would fail on our config.
+        return None
+
+    # ------------------------------------------------------------------ training
+    def _on_learners(self, fn: Any) -> list[Any]:
+        """Run ``fn(learner)`` on every learner; return the values (raise on failure)."""
+        return [r.get() for r in self.learner_group.foreach_learner(fn)]
+
+    def current_epsilon(self) -> float:
+        t = self.metrics.peek((ENV_RUNNER_RESULTS, NUM_ENV_STEPS_SAMPLED_LIFETIME), default=0)
+        return piecewise_linear(self.config.epsilon, t)
+
+    def _sample(self, *, explore: bool = True) -> list[dict[str, np.ndarray]]:
+        cfg: QMIXConfig = self.config
+        kwargs = dict(
+            num_episodes=cfg.episodes_per_sample,
+            explore=explore,
+            epsilon=self.current_epsilon(),
+            agent_ids=self.env_info.agent_ids,
+        )
+        group = self.env_runner_group
+        if group.num_remote_env_runners() == 0:
+            results = [_sample_arrays(self.env_runner, **kwargs)]
+        else:
+            results = group.foreach_env_runner(lambda r: _sample_arrays(r, **kwargs), local_env_runner=False)
+        arrays = [a for res, _ in results for a in res]
+        self.metrics.aggregate([m for _, m in results], key=ENV_RUNNER_RESULTS)
+        return arrays
+
+    @override(Algorithm)
+    def training_step(self) -> None:
+        cfg: QMIXConfig = self.config
+        with self.metrics.log_time((TIMERS, ENV_RUNNER_SAMPLING_TIMER)):
+            arrays = self._sample()
+        self.replay.add(arrays)
+        for ep in arrays:
+            self.metrics.log_value(TEAM_RETURN_MEAN, team_return(ep), window=100)
+        self.metrics.log_value(EPSILON, self.current_epsilon(), window=1)
+        self.metrics.log_value(REPLAY_EPISODES, len(self.replay), window=1)
+        if len(self.replay) < cfg.train_batch_size:
+            return
+        episodes_lifetime = self.replay.num_episodes_added
+        with self.metrics.log_time((TIMERS, LEARNER_UPDATE_TIMER)):
+            for _ in range(cfg.num_updates_per_iteration):
+                batch = self.replay.sample(cfg.train_batch_size)
+                results = self._on_learners(lambda learner, b=batch: learner.update_from_arrays(b))
+                self.metrics.aggregate(results, key=LEARNER_RESULTS)
+            if episodes_lifetime - self._episodes_at_last_target_update >= cfg.target_network_update_freq:
+                self._on_learners(lambda learner: learner.update_target_networks())
+                self._episodes_at_last_target_update = episodes_lifetime
+                self._num_target_updates += 1
+        self.metrics.log_value(NUM_TARGET_UPDATES, self._num_target_updates, window=1)
+        with self.metrics.log_time((TIMERS, SYNCH_WORKER_WEIGHTS_TIMER)):
+            self.env_runner_group.sync_weights(
+                from_worker_or_learner_group=self.learner_group, policies=[AGENT_MODULE], inference_only=True
+            )
+
+    # ------------------------------------------------------------------ evaluation
+    def evaluation_env_factory(self, *, domain: Any = None):
+        """A factory of evaluation envs: ``evaluation_config`` env settings, MPEv2's eval window."""
+        cfg = self.config.get_evaluation_config_object()
+        env_config = dict(cfg.env_config or {})
+        if isinstance(cfg.env, str) and cfg.env.startswith(MPEV2_PREFIX):
+            env_config.setdefault("evaluation", True)
+        if domain is not None:
+            env_config["domain"] = domain
+        return lambda: make_env(cfg.env, env_config)
+
+    @override(Algorithm)
+    def evaluate(self, parallel_train_future: Any = None, *, domain: Any = None) -> dict[str, Any]:
+        """Greedy team returns over ``evaluation_duration`` episodes with fixed seeds.
+
+        Runs on the learner's agent module (the latest weights); episode ``i`` is reset with
+        ``seed + i`` where ``seed`` is the config's ``seed`` (0 if unset).
+        """
+        from rllib_ff.evaluation import run_episodes
+
+        cfg: QMIXConfig = self.config
+        factory = self.evaluation_env_factory(domain=domain)
+        episodes, seed = int(cfg.evaluation_duration), int(cfg.seed or 0)
+        transform = self.evaluation_obs_transform()
+        (returns,) = self._on_learners(
+            lambda learner: run_episodes(
+                learner.module[AGENT_MODULE], factory, episodes=episodes, seed=seed, obs_transform=transform
+            )
+        )
+        stats = {
+            TEAM_RETURN_MEAN: float(np.mean(returns)),
+            TEAM_RETURN_STD: float(np.std(returns)),
+            EPISODE_RETURN_MEAN: float(np.mean(returns)),
+            NUM_EPISODES: len(returns),
+            TEAM_RETURNS: returns,
+        }
+        return {EVALUATION_RESULTS: {ENV_RUNNER_RESULTS: stats}}
+
+    def evaluation_obs_transform(self) -> Any:
+        """Observation transform applied at evaluation (none for plain QMIX)."""
+        return None
+
+    # ------------------------------------------------------------------ checkpoints
+    @override(Algorithm)
+    def get_state(self, *args: Any, **kwargs: Any) -> dict[str, Any]:
+        state = super().get_state(*args, **kwargs)
+        own = {
+            "episodes_at_last_target_update": self._episodes_at_last_target_update,
+            "num_target_updates": self._num_target_updates,
+        }
+        if self.config.store_buffer_in_checkpoints:
+            own["replay"] = self.replay.get_state()
+        state[QMIX_STATE] = own
+        return state
+
+    @override(Algorithm)
+    def set_state(self, state: dict[str, Any]) -> None:
+        super().set_state(state)
+        own = state.get(QMIX_STATE)
+        if own:
+            if "replay" in own:
+                self.replay.set_state(own["replay"])
+            self._episodes_at_last_target_update = own["episodes_at_last_target_update"]
+            self._num_target_updates = own["num_target_updates"]
+
+
+__all__ = ["QMIX", "QMIXConfig", "piecewise_linear", "policy_mapping_fn"]

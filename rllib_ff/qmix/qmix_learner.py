@@ -1,0 +1,56 @@
+"""Framework-free part of the QMIX learner: the update entry point and target syncing.
+
+The algorithm calls, via ``LearnerGroup.foreach_learner``:
+
+- ``update_from_arrays(batch)`` with a replay batch of joint episode arrays (see
+  ``rllib_ff.qmix.episodes``); the framework learner implements ``_update_from_arrays``;
+- ``update_target_networks()`` every ``target_network_update_freq`` episodes: a full copy
+  (tau = 1) of every (main, target) pair of every module implementing ``TargetNetworkAPI``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from ray.rllib.core.learner.learner import Learner
+from ray.rllib.core.learner.utils import update_target_network
+from ray.rllib.core.rl_module.apis import TargetNetworkAPI
+from ray.rllib.utils.annotations import override
+from ray.rllib.utils.metrics import ALL_MODULES
+
+from rllib_ff.qmix.constants import NUM_UPDATES
+
+
+class QMIXLearner(Learner):
+    """QMIX learner logic shared by all frameworks."""
+
+    @override(Learner)
+    def build(self) -> None:
+        super().build()
+        # Targets are made after the optimizers so that frozen copies never reach one.
+        self.module.foreach_module(
+            lambda mid, mod: mod.make_target_networks() if isinstance(mod, TargetNetworkAPI) else None
+        )
+
+    def update_from_arrays(self, batch: dict[str, np.ndarray]) -> dict[str, Any]:
+        """One gradient step on a batch of joint episodes; returns the reduced metrics."""
+        self._update_from_arrays(batch)
+        self.metrics.log_value((ALL_MODULES, NUM_UPDATES), 1, reduce="sum")
+        return self.metrics.reduce()
+
+    def _update_from_arrays(self, batch: dict[str, np.ndarray]) -> None:
+        raise NotImplementedError
+
+    def update_target_networks(self) -> None:
+        """Copy every main network into its target network."""
+        for module_id in self.module.keys():
+            module = self.module[module_id]
+            if isinstance(module, TargetNetworkAPI):
+                for main, target in module.get_target_network_pairs():
+                    update_target_network(main_net=main, target_net=target, tau=1.0)
+
+    def compute_loss_for_module(self, *, module_id: str, config: Any, batch: dict, fwd_out: dict) -> Any:
+        # Required by TorchLearner; QMIX's loss couples all agents through the mixer and is
+        # computed for the whole MultiRLModule in `_update_from_arrays`.
+        raise NotImplementedError("QMIX computes one joint loss in _update_from_arrays")

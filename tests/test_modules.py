@@ -1,0 +1,387 @@
+"""Unit tests of the QMIX agent RLModule (MLP / attention) and the mixers (QMIX, VDN)."""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import gymnasium as gym
+import mpev2
+import numpy as np
+import pytest
+import torch
+from mpev2 import Keys
+from ray.rllib.core.columns import Columns
+from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
+from ray.rllib.core.rl_module.rl_module import RLModuleSpec
+
+from rllib_ff.modules import (
+    HIDDEN_STATE,
+    QF_PREDS,
+    RESETS,
+    MixerModule,
+    QMIXAgentModule,
+    QMixer,
+    VDNMixer,
+    state_features,
+)
+
+N_ACTIONS = 5
+HIDDEN = 16
+
+
+@functools.cache
+def env_spaces(env: str = "spread", max_entities: int | None = None) -> tuple[gym.spaces.Dict, gym.Space, list, list]:
+    pz = mpev2.parallel_env(env, max_entities=max_entities)
+    caps = [pz.capacity[t] for t in mpev2.ENTITY_TYPES[env]]
+    n_train = [mpev2.n_train(env)[t] for t in mpev2.ENTITY_TYPES[env]]
+    return pz.observation_space("agent_0"), pz.action_space("agent_0"), caps, n_train
+
+
+def build_agent(backbone: str = "mlp", env: str = "spread", max_entities: int | None = None, **overrides: Any):
+    obs_space, act_space, caps, n_train = env_spaces(env, max_entities)
+    cfg = {"backbone": backbone, "hidden_dim": HIDDEN, "type_caps": caps, "n_train": n_train, "n_heads": 2}
+    cfg.update(overrides)
+    return RLModuleSpec(
+        module_class=QMIXAgentModule, observation_space=obs_space, action_space=act_space, model_config=cfg
+    ).build()
+
+
+def random_obs(module: QMIXAgentModule, b: int, t: int, *, seed: int = 0) -> dict[str, torch.Tensor]:
+    """Random contract-shaped observations ``[B, T, ...]`` (row 0 always present)."""
+    g = torch.Generator().manual_seed(seed)
+    e, f = module.observation_space[Keys.ENTITIES].shape
+    mask = (torch.rand(b, t, e, generator=g) < 0.6).to(torch.int8)
+    mask[..., 0] = 1
+    entities = torch.randn(b, t, e, f, generator=g) * mask.unsqueeze(-1)
+    last_action = torch.nn.functional.one_hot(torch.randint(0, N_ACTIONS, (b, t), generator=g), N_ACTIONS).float()
+    return {
+        Keys.ENTITIES: entities,
+        Keys.ENTITY_TYPE: torch.zeros(b, t, e, dtype=torch.int8),
+        Keys.ENTITY_MASK: mask,
+        Keys.LAST_ACTION: last_action,
+        Keys.STATE: torch.randn(b, t, e, f, generator=g),
+        Keys.STATE_MASK: torch.ones(b, t, e, dtype=torch.int8),
+    }
+
+
+def q_values(module: QMIXAgentModule, obs: dict, h: torch.Tensor | None = None, **extra: Any) -> torch.Tensor:
+    batch = {Columns.OBS: obs, **extra}
+    if h is not None:
+        batch[Columns.STATE_IN] = {HIDDEN_STATE: h}
+    with torch.no_grad():
+        return module.compute_q_values(batch)[QF_PREDS]
+
+
+def mixers(n: int, s: int) -> dict[str, torch.nn.Module]:
+    torch.manual_seed(0)
+    return {
+        "qmix-abs": QMixer(n, s, embed_dim=8, hypernet_embed=16, activation="abs"),
+        "qmix-softmax": QMixer(n, s, embed_dim=8, hypernet_embed=16, activation="softmax"),
+        "vdn": VDNMixer(),
+    }
+
+
+# ---------------------------------------------------------------------------- mixers
+@pytest.mark.parametrize("activation", ["abs", "softmax"])
+def test_qmixer_monotonic(activation: str) -> None:
+    torch.manual_seed(1)
+    n, s = 4, 12
+    mixer = QMixer(n, s, embed_dim=8, hypernet_embed=16, activation=activation)
+    q = torch.randn(6, 5, n, requires_grad=True)
+    state = torch.randn(6, 5, s) * 3
+    mask = torch.rand(6, 5, n) < 0.7
+    q_tot = mixer(q, state, mask)
+    assert q_tot.shape == (6, 5)
+    (grad,) = torch.autograd.grad(q_tot.sum(), q)  # each q_tot depends only on its own step's q
+    assert (grad >= 0).all()
+    assert (grad[~mask] == 0).all()
+    with torch.no_grad():
+        for i in range(n):
+            bumped = q.detach().clone()
+            bumped[..., i] += 0.5
+            assert (mixer(bumped, state, mask) >= q_tot - 1e-6).all()
+
+
+@pytest.mark.parametrize("name", ["qmix-abs", "qmix-softmax", "vdn"])
+def test_absent_agent_has_no_effect(name: str) -> None:
+    n, s = 4, 12
+    mixer = mixers(n, s)[name]
+    torch.manual_seed(2)
+    q = torch.randn(3, 7, n)
+    state = torch.randn(3, 7, s)
+    mask = torch.ones(3, 7, n, dtype=torch.bool)
+    mask[..., 2] = False
+    mask[0, :, 0] = False
+    ref = mixer(q, state, mask)
+    wild = q.clone()
+    wild[..., 2] = 1e6
+    wild[0, :, 0] = -1e6
+    assert torch.equal(mixer(wild, state, mask), ref)
+    if name == "vdn":
+        assert torch.allclose(ref, (q * mask).sum(-1))
+
+
+@pytest.mark.parametrize("name", ["qmix-abs", "qmix-softmax", "vdn"])
+def test_all_absent_step_is_finite(name: str) -> None:
+    n, s = 3, 6
+    mixer = mixers(n, s)[name]
+    q = torch.randn(2, 4, n, requires_grad=True)
+    state = torch.randn(2, 4, s)
+    mask = torch.zeros(2, 4, n, dtype=torch.bool)
+    mask[0, 1] = True
+    q_tot = mixer(q, state, mask)
+    assert torch.isfinite(q_tot).all()
+    q_tot.sum().backward()
+    assert torch.isfinite(q.grad).all()
+    params = list(mixer.parameters())
+    assert all(torch.isfinite(p.grad).all() for p in params)
+
+
+def test_state_features_masks_and_flattens() -> None:
+    state = torch.randn(2, 3, 5, 4)
+    mask = torch.tensor([1, 0, 1, 0, 0], dtype=torch.int8).expand(2, 3, 5)
+    out = state_features(state, mask)
+    assert out.shape == (2, 3, 20)
+    assert torch.equal(out.reshape(2, 3, 5, 4)[..., 1, :], torch.zeros(2, 3, 4))
+    assert torch.equal(out.reshape(2, 3, 5, 4)[..., 0, :], state[..., 0, :])
+
+
+def test_mixer_module_builds_learner_only_and_targets() -> None:
+    obs_space, act_space, _, _ = env_spaces()
+    e, f = obs_space[Keys.STATE].shape
+    agent_cfg = {"backbone": "mlp", "hidden_dim": HIDDEN, "type_caps": [7, 7], "n_train": [4, 4]}
+    spec = MultiRLModuleSpec(
+        rl_module_specs={
+            "agent": RLModuleSpec(
+                module_class=QMIXAgentModule,
+                observation_space=obs_space,
+                action_space=act_space,
+                model_config=agent_cfg,
+            ),
+            "mixer": RLModuleSpec(
+                module_class=MixerModule,
+                observation_space=obs_space,
+                action_space=act_space,
+                learner_only=True,
+                model_config={"mixer": "qmix", "n_agents": 7, "state_dim": e * f, "mixing_embed_dim": 8},
+            ),
+        }
+    )
+    multi = spec.build()
+    mod = multi["mixer"]
+    assert mod.has_parameters and not mod.is_stateful()
+    mod.make_target_networks()
+    q = torch.randn(2, 3, 7)
+    st = state_features(torch.randn(2, 3, e, f), torch.ones(2, 3, e))
+    mask = torch.rand(2, 3, 7) < 0.5
+    assert torch.equal(mod.mix(q, st, mask), mod.mix_target(q, st, mask))
+    before = mod.mix_target(q, st, mask)
+    with torch.no_grad():
+        for p in mod.mixer.parameters():
+            p.add_(0.3)
+    assert torch.equal(mod.mix_target(q, st, mask), before)
+    assert not torch.equal(mod.mix(q, st, mask), before)
+    assert len(mod.get_target_network_pairs()) == 1
+    with pytest.raises(NotImplementedError):
+        mod.forward_inference({})
+
+    vdn = RLModuleSpec(
+        module_class=MixerModule, observation_space=obs_space, action_space=act_space, model_config={"mixer": "vdn"}
+    ).build()
+    assert not vdn.has_parameters
+    vdn.make_target_networks()
+    assert torch.equal(vdn.mix_target(q, st, mask), (q * mask).sum(-1))
+
+
+@pytest.mark.parametrize(
+    ("cfg", "key"),
+    [
+        ({"mixer": "qmx"}, "mixer"),
+        ({"mixer": "qmix", "state_dim": 8}, "n_agents"),
+        ({"mixer": "qmix", "n_agents": 3}, "state_dim"),
+        ({"mixer": "qmix", "n_agents": 3, "state_dim": 0}, "state_dim"),
+        ({"mixer": "qmix", "n_agents": 3, "state_dim": 8, "mixing_embed_dim": 2.5}, "mixing_embed_dim"),
+        ({"mixer": "qmix", "n_agents": 3, "state_dim": 8, "hypernet_embed_dim": -1}, "hypernet_embed_dim"),
+        ({"mixer": "qmix", "n_agents": 3, "state_dim": 8, "hypernet_activation": "relu"}, "hypernet_activation"),
+    ],
+)
+def test_mixer_module_bad_config(cfg: dict, key: str) -> None:
+    obs_space, act_space, _, _ = env_spaces()
+    spec = RLModuleSpec(module_class=MixerModule, observation_space=obs_space, action_space=act_space, model_config=cfg)
+    with pytest.raises(ValueError, match=key):
+        spec.build()
+
+
+# ---------------------------------------------------------------------------- agent module
+@pytest.mark.parametrize("backbone", ["mlp", "attention"])
+def test_agent_shapes_and_runner_forward(backbone: str) -> None:
+    module = build_agent(backbone)
+    assert module.is_stateful()
+    init = module.get_initial_state()
+    assert set(init) == {HIDDEN_STATE} and init[HIDDEN_STATE].shape == (HIDDEN,)
+    b, t = 3, 9
+    out = module.compute_q_values({Columns.OBS: random_obs(module, b, t)})
+    assert out[QF_PREDS].shape == (b, t, N_ACTIONS)
+    assert out[Columns.STATE_OUT][HIDDEN_STATE].shape == (b, HIDDEN)
+    assert module.forward_train({Columns.OBS: random_obs(module, b, t)})[QF_PREDS].shape == (b, t, N_ACTIONS)
+
+    # Runner-shaped: obs [B, 1, ...], STATE_IN [B, H]; actions keep the time axis, state_out not.
+    obs = random_obs(module, 4, 1, seed=3)
+    h = torch.randn(4, HIDDEN)
+    for fwd in (module.forward_inference, module.forward_exploration):
+        res = fwd({Columns.OBS: obs, Columns.STATE_IN: {HIDDEN_STATE: h}})
+        assert res[Columns.ACTIONS].shape == (4, 1) and res[Columns.ACTIONS].dtype == torch.int64
+        assert res[Columns.STATE_OUT][HIDDEN_STATE].shape == (4, HIDDEN)
+        # What RLlib's RemoveSingleTsTimeRankFromBatch does to each per-agent item:
+        assert np.squeeze(res[Columns.ACTIONS].numpy()[0], axis=0).shape == ()
+    greedy = q_values(module, obs, h).argmax(-1)
+    assert torch.equal(
+        module.forward_inference({Columns.OBS: obs, Columns.STATE_IN: {HIDDEN_STATE: h}})[Columns.ACTIONS], greedy
+    )
+
+
+@pytest.mark.parametrize("backbone", ["mlp", "attention"])
+def test_resets_reinitialise_state(backbone: str) -> None:
+    module = build_agent(backbone)
+    obs = random_obs(module, 2, 7, seed=4)
+    h = torch.randn(2, HIDDEN)
+    resets = torch.zeros(2, 7, dtype=torch.bool)
+    resets[:, 3] = True
+    with_reset = q_values(module, obs, h, **{RESETS: resets})
+    no_reset = q_values(module, obs, h)
+    fresh = q_values(module, {k: v[:, 3:] for k, v in obs.items()})
+    assert torch.allclose(with_reset[:, :3], no_reset[:, :3])
+    assert torch.allclose(with_reset[:, 3:], fresh, atol=1e-6)
+    assert not torch.allclose(no_reset[:, 3:], fresh, atol=1e-4)
+    # A reset at t=0 ignores STATE_IN.
+    resets0 = torch.zeros(2, 7, dtype=torch.bool)
+    resets0[:, 0] = True
+    assert torch.allclose(q_values(module, obs, h, **{RESETS: resets0}), q_values(module, obs), atol=1e-6)
+
+
+def test_epsilon_greedy() -> None:
+    module = build_agent("mlp")
+    assert isinstance(module.epsilon, float) and module.epsilon == 0.0
+    assert not any("epsilon" in k for k in module.state_dict())
+    n = 4000
+    obs = random_obs(module, n, 1, seed=5)
+    batch = {Columns.OBS: obs, Columns.STATE_IN: {HIDDEN_STATE: torch.zeros(n, HIDDEN)}}
+    greedy = q_values(module, obs).argmax(-1)
+    assert torch.equal(module.forward_exploration(batch)[Columns.ACTIONS], greedy)
+    module.epsilon = 1.0
+    module.set_state(module.get_state())  # weight sync leaves epsilon alone
+    assert module.epsilon == 1.0
+    torch.manual_seed(0)
+    counts = torch.bincount(module.forward_exploration(batch)[Columns.ACTIONS].flatten(), minlength=N_ACTIONS)
+    freq = counts.float() / n
+    assert freq.shape == (N_ACTIONS,) and ((freq - 0.2).abs() < 0.04).all(), freq
+
+
+def test_attention_params_independent_of_entities_and_mask() -> None:
+    small = build_agent("attention")
+    big = build_agent("attention", max_entities=10)
+    assert big.observation_space[Keys.ENTITIES].shape[0] != small.observation_space[Keys.ENTITIES].shape[0]
+    n_small = sum(p.numel() for p in small.parameters())
+    assert n_small == sum(p.numel() for p in big.parameters())
+    # The same weights run on the larger observation.
+    big.set_state(small.get_state())
+    assert q_values(big, random_obs(big, 2, 3)).shape == (2, 3, N_ACTIONS)
+
+    obs = random_obs(small, 3, 4, seed=6)
+    mask = obs[Keys.ENTITY_MASK]
+    mask[..., 5] = 0
+    mask[..., 9] = 1
+    ref = q_values(small, obs)
+    changed = {k: v.clone() for k, v in obs.items()}
+    changed[Keys.ENTITIES][..., 5, :] = 123.0
+    assert torch.allclose(q_values(small, changed), ref, atol=1e-6)
+    changed[Keys.ENTITIES][..., 9, :] += 1.0  # a present row does matter
+    assert not torch.allclose(q_values(small, changed), ref, atol=1e-4)
+    # A fully masked observation (learner padding) still gives finite Qs.
+    pad = {k: torch.zeros_like(v) for k, v in obs.items()}
+    assert torch.isfinite(q_values(small, pad)).all()
+
+
+def test_mlp_reads_only_first_n_train_rows() -> None:
+    module = build_agent("mlp")  # caps [7, 7], n_train [4, 4]
+    assert module.n_train == [4, 4]
+    obs = random_obs(module, 2, 3, seed=7)
+    obs[Keys.ENTITY_MASK][:] = 1
+    ref = q_values(module, obs)
+    for row in (4, 6, 7 + 4, 13):  # beyond n_train in the agent and target blocks
+        changed = {k: v.clone() for k, v in obs.items()}
+        changed[Keys.ENTITIES][..., row, :] += 5.0
+        assert torch.equal(q_values(module, changed), ref), row
+    for row in (1, 3, 7, 10):  # within n_train
+        changed = {k: v.clone() for k, v in obs.items()}
+        changed[Keys.ENTITIES][..., row, :] += 5.0
+        assert not torch.allclose(q_values(module, changed), ref), row
+    # A masked row within n_train is read as zeros.
+    masked = {k: v.clone() for k, v in obs.items()}
+    masked[Keys.ENTITY_MASK][..., 2] = 0
+    zeroed = {k: v.clone() for k, v in masked.items()}
+    zeroed[Keys.ENTITIES][..., 2, :] = 0.0
+    assert torch.equal(q_values(module, masked), q_values(module, zeroed))
+
+
+def test_mlp_with_four_types() -> None:
+    module = build_agent("mlp", env="adversary")
+    obs = random_obs(module, 2, 3)
+    assert q_values(module, obs).shape == (2, 3, N_ACTIONS)
+
+
+@pytest.mark.parametrize("backbone", ["mlp", "attention"])
+def test_target_networks(backbone: str) -> None:
+    module = build_agent(backbone)
+    with pytest.raises(RuntimeError, match="make_target_networks"):
+        module.forward_target({Columns.OBS: random_obs(module, 1, 1)})
+    module.make_target_networks()
+    pairs = module.get_target_network_pairs()
+    assert len(pairs) == 3
+    assert all(not p.requires_grad for _, tgt in pairs for p in tgt.parameters())
+    obs = random_obs(module, 2, 5, seed=8)
+    h = torch.randn(2, HIDDEN)
+    batch = {Columns.OBS: obs, Columns.STATE_IN: {HIDDEN_STATE: h}}
+    target_q = module.forward_target(batch)[QF_PREDS]
+    assert torch.equal(target_q, q_values(module, obs, h))
+    with torch.no_grad():
+        for p in module.nets.parameters():
+            p.add_(0.1)
+    assert torch.equal(module.forward_target(batch)[QF_PREDS], target_q)
+    assert not torch.allclose(q_values(module, obs, h), target_q)
+
+    # Weight sync to an inference-only runner module carries no target weights.
+    state = module.get_state(inference_only=True)
+    assert state and not any(k.startswith("_target_nets") for k in state)
+    obs_space, act_space, _, _ = env_spaces()
+    runner = RLModuleSpec(
+        module_class=QMIXAgentModule,
+        observation_space=obs_space,
+        action_space=act_space,
+        inference_only=True,
+        model_config=module.model_config,
+    ).build()
+    runner.set_state(state)
+    assert torch.equal(q_values(runner, obs, h), q_values(module, obs, h))
+
+
+@pytest.mark.parametrize(
+    ("overrides", "key"),
+    [
+        ({"backbone": "transformer"}, "backbone"),
+        ({"hidden_dim": 0}, "hidden_dim"),
+        ({"hidden_dim": "64"}, "hidden_dim"),
+        ({"type_caps": None}, "type_caps"),
+        ({"type_caps": [7, 6]}, "type_caps"),
+        ({"n_train": None}, "n_train"),
+        ({"n_train": [4, 8]}, "n_train"),
+        ({"n_train": [4]}, "n_train"),
+        ({"n_train": [0, 4]}, "n_train"),
+        ({"backbone": "attention", "n_heads": 3}, "n_heads"),
+        ({"backbone": "attention", "n_heads": 0}, "n_heads"),
+    ],
+)
+def test_agent_bad_config(overrides: dict, key: str) -> None:
+    with pytest.raises(ValueError, match=key):
+        build_agent(**overrides)
