@@ -64,8 +64,12 @@ from rllib_ff.qmix.episodes import episode_to_arrays, team_return
 from rllib_ff.qmix.replay import EpisodeReplayBuffer
 
 MPEV2_PREFIX = "mpev2/"
+_UNSET = object()
+#: Evaluation seeds start here (plus the training seed): never the training episodes' seeds.
+EVAL_SEED_OFFSET = 10_000
 QMIX_STATE = "qmix"
 TEAM_RETURNS = "team_returns"
+SAMPLE_TAG = "qmix_sample"
 
 
 def policy_mapping_fn(agent_id: Any, episode: Any = None, **kwargs: Any) -> str:
@@ -88,8 +92,9 @@ class QMIXConfig(AlgorithmConfig):
         self.num_env_runners = 1
         self.num_envs_per_env_runner = 8
         self.num_episodes_per_sample = None  # None: num_envs_per_env_runner per runner
+        self.overlap_sampling = True  # remote runners sample while the learner updates
         # Training (RLlib DQN names where one exists).
-        self.lr = 5e-4
+        self.lr = 3e-4
         self.gamma = 0.99
         self.double_q = True
         self.grad_clip = 10.0
@@ -125,10 +130,12 @@ class QMIXConfig(AlgorithmConfig):
         self,
         *,
         double_q: bool | None = NotProvided,
+        replay_buffer_config: Mapping[str, Any] | None = NotProvided,
         epsilon: Sequence[Sequence[float]] | None = NotProvided,
         target_network_update_freq: int | None = NotProvided,
         num_updates_per_iteration: int | None = NotProvided,
         num_episodes_per_sample: int | None = NotProvided,
+        overlap_sampling: bool | None = NotProvided,
         rmsprop_alpha: float | None = NotProvided,
         rmsprop_eps: float | None = NotProvided,
         backbone: str | None = NotProvided,
@@ -147,7 +154,7 @@ class QMIXConfig(AlgorithmConfig):
         super().training(**kwargs)
         for name, value in locals().items():
             if name not in ("self", "kwargs", "__class__") and value is not NotProvided:
-                setattr(self, name, value)
+                setattr(self, name, dict(value) if name == "replay_buffer_config" else value)
         return self
 
     # ------------------------------------------------------------------ validation
@@ -163,8 +170,8 @@ class QMIXConfig(AlgorithmConfig):
                     f"QMIXConfig.{field}={getattr(self, field)!r} is not allowed; allowed: {list(allowed)}"
                 )
 
-        def positive(field: str, value: Any = None, *, integer: bool = True) -> None:
-            v = getattr(self, field) if value is None else value
+        def positive(field: str, value: Any = _UNSET, *, integer: bool = True) -> None:
+            v = getattr(self, field) if value is _UNSET else value
             ok = isinstance(v, int) and not isinstance(v, bool) if integer else isinstance(v, (int, float))
             if not ok or v <= 0:
                 kind = "a positive int" if integer else "a positive number"
@@ -187,11 +194,15 @@ class QMIXConfig(AlgorithmConfig):
         if self.backbone == "attention" and self.hidden_dim % self.n_heads:
             raise ValueError(f"QMIXConfig.hidden_dim={self.hidden_dim} must be divisible by n_heads={self.n_heads}")
         capacity = (self.replay_buffer_config or {}).get("capacity")
-        positive("replay_buffer_config['capacity']", capacity)
+        positive("replay_buffer_config['capacity']", capacity)  # None (missing) fails here too
         extra = set(self.replay_buffer_config) - {"capacity"}
         if extra:
             raise ValueError(f"QMIXConfig.replay_buffer_config: unknown key(s) {sorted(extra)}; allowed: ['capacity']")
-        if not self.epsilon or any(len(p) != 2 for p in self.epsilon):
+
+        def is_point(p: Any) -> bool:
+            return isinstance(p, Sequence) and len(p) == 2 and all(isinstance(x, (int, float)) for x in p)
+
+        if not isinstance(self.epsilon, Sequence) or not self.epsilon or not all(map(is_point, self.epsilon)):
             raise ValueError(f"QMIXConfig.epsilon must be a schedule [[env_step, value], ...], got {self.epsilon!r}")
         steps = [p[0] for p in self.epsilon]
         if steps != sorted(steps) or any(not 0.0 <= p[1] <= 1.0 for p in self.epsilon):
@@ -284,6 +295,11 @@ def make_env(env: Any, env_config: Mapping | None) -> Any:
     from ray.tune.registry import ENV_CREATOR, _global_registry
 
     ctx = EnvContext(dict(env_config or {}), worker_index=0)
+    if isinstance(env, str) and env.startswith(MPEV2_PREFIX) and not _global_registry.contains(ENV_CREATOR, env):
+        # Ray's registry forgets ids at ray.shutdown(); MPEv2's are cheap to register again.
+        from mpev2 import register_rllib_envs
+
+        register_rllib_envs()
     if isinstance(env, str):
         if not _global_registry.contains(ENV_CREATOR, env):
             raise ValueError(
@@ -320,6 +336,7 @@ class QMIX(Algorithm):
         self.replay = EpisodeReplayBuffer(cfg.replay_buffer_config["capacity"], seed=cfg.seed)
         self._episodes_at_last_target_update = 0
         self._num_target_updates = 0
+        self._sample_in_flight = False
 
     @override(Algorithm)
     def _create_local_replay_buffer_if_necessary(self, config: Any) -> None:
@@ -336,6 +353,7 @@ class QMIX(Algorithm):
         return piecewise_linear(self.config.epsilon, t)
 
     def _sample(self, *, explore: bool = True) -> list[dict[str, np.ndarray]]:
+        """Episodes (as joint arrays) from the env runner(s); see ``overlap_sampling``."""
         cfg: QMIXConfig = self.config
         kwargs = dict(
             num_episodes=cfg.episodes_per_sample,
@@ -346,8 +364,16 @@ class QMIX(Algorithm):
         group = self.env_runner_group
         if group.num_remote_env_runners() == 0:
             results = [_sample_arrays(self.env_runner, **kwargs)]
-        else:
+        elif not cfg.overlap_sampling:
             results = group.foreach_env_runner(lambda r: _sample_arrays(r, **kwargs), local_env_runner=False)
+        else:
+            # Remote runners sample the next episodes while the learner updates on these ones
+            # (their weights are then one update behind): the two cores stay busy.
+            if not self._sample_in_flight:
+                group.foreach_env_runner_async(lambda r: _sample_arrays(r, **kwargs), tag=SAMPLE_TAG)
+            results = [r for _, r in group.fetch_ready_async_reqs(tags=SAMPLE_TAG, timeout_seconds=None)]
+            group.foreach_env_runner_async(lambda r: _sample_arrays(r, **kwargs), tag=SAMPLE_TAG)
+            self._sample_in_flight = True
         arrays = [a for res, _ in results for a in res]
         self.metrics.aggregate([m for _, m in results], key=ENV_RUNNER_RESULTS)
         return arrays
@@ -392,17 +418,21 @@ class QMIX(Algorithm):
         return lambda: make_env(cfg.env, env_config)
 
     @override(Algorithm)
-    def evaluate(self, parallel_train_future: Any = None, *, domain: Any = None) -> dict[str, Any]:
+    def evaluate(
+        self, parallel_train_future: Any = None, *, domain: Any = None, seed: int | None = None
+    ) -> dict[str, Any]:
         """Greedy team returns over ``evaluation_duration`` episodes with fixed seeds.
 
         Runs on the learner's agent module (the latest weights); episode ``i`` is reset with
-        ``seed + i`` where ``seed`` is the config's ``seed`` (0 if unset).
+        ``seed + i``; ``seed`` defaults to the config's seed + ``EVAL_SEED_OFFSET``, so that
+        evaluation episodes differ from training episodes.
         """
         from rllib_ff.evaluation import run_episodes
 
         cfg: QMIXConfig = self.config
         factory = self.evaluation_env_factory(domain=domain)
-        episodes, seed = int(cfg.evaluation_duration), int(cfg.seed or 0)
+        episodes = int(cfg.evaluation_duration)
+        seed = int(cfg.seed or 0) + EVAL_SEED_OFFSET if seed is None else int(seed)
         transform = self.evaluation_obs_transform()
         (returns,) = self._on_learners(
             lambda learner: run_episodes(

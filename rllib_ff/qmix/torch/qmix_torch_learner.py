@@ -41,16 +41,30 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
 
     @override(TorchLearner)
     def postprocess_gradients(self, gradients_dict):
-        # One global-norm clip over agent and mixer parameters together (as in pymarl).
+        # One global-norm clip over agent and mixer gradients together (as in pymarl).
         grads = [g for g in gradients_dict.values() if g is not None]
+        if not grads:
+            return gradients_dict
+        norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
         clip = self.config.grad_clip
-        if grads:
-            norm = torch.nn.utils.clip_grad_norm_(grads, clip if clip is not None else float("inf"))
-            self.metrics.log_value((ALL_MODULES, GRAD_NORM), float(norm), window=1)
+        if clip is not None:
+            scale = (clip / (norm + 1e-6)).clamp(max=1.0)
+            for g in grads:
+                g.mul_(scale)
+        self.metrics.log_value((ALL_MODULES, GRAD_NORM), float(norm), window=1)
         return gradients_dict
 
     def _tensors(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-        return {k: torch.from_numpy(np.ascontiguousarray(v)).to(self._device) for k, v in batch.items()}
+        # Agent slots after the last one ever present in this batch hold nothing: leave them out
+        # of the GRU unroll (in-domain Spread uses 4 of 7 slots) and pad their Qs back later.
+        used = np.flatnonzero(batch[C.PRESENT].any(axis=(0, 1)))
+        n_used = int(used[-1]) + 1 if len(used) else 1
+        out = {}
+        for k, v in batch.items():
+            if k in _AGENT_AXIS:
+                v = v[:, :, :n_used] if v.ndim >= 3 else v
+            out[k] = torch.from_numpy(np.ascontiguousarray(v)).to(self._device)
+        return out
 
     def _agent_q(self, b: dict[str, torch.Tensor], *, target: bool) -> torch.Tensor:
         """Per-agent Q-values ``[B, T+1, N, A]`` from the whole episode (GRU unrolled over T+1)."""
@@ -86,13 +100,14 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
         return q.reshape(bsz, n, t1, -1).transpose(1, 2)
 
     def _update_from_arrays(self, batch: dict[str, np.ndarray]) -> None:
+        n_agents = batch[C.PRESENT].shape[2]
         b = self._tensors(batch)
         mixer = self.module[MIXER_MODULE]
-        active = b[C.ACTIVE].bool()
-        actions = b[C.ACTIONS].long()
-        q = self._agent_q(b, target=False)  # [B, T+1, N, A]
+        active = _pad_agents(b[C.ACTIVE].bool(), n_agents)
+        actions = _pad_agents(b[C.ACTIONS].long(), n_agents)
+        q = _pad_agents(self._agent_q(b, target=False), n_agents)  # [B, T+1, N, A]
         with torch.no_grad():
-            q_next_target = self._agent_q(b, target=True)[:, 1:]
+            q_next_target = _pad_agents(self._agent_q(b, target=True), n_agents)[:, 1:]
             if self.config.double_q:
                 best = q[:, 1:].detach().argmax(-1, keepdim=True)
             else:
@@ -115,3 +130,15 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
         self.metrics.log_value((ALL_MODULES, TD_LOSS), float(loss.detach()), window=1)
         self.metrics.log_value((ALL_MODULES, Q_TOT_MEAN), float((q_tot.detach() * mask).sum()) / denom, window=1)
         self.metrics.log_value((ALL_MODULES, TARGET_MEAN), float((targets * mask).sum()) / denom, window=1)
+
+
+#: Batch keys with an agent axis at dim 2 (``[B, T(+1), N, ...]``).
+_AGENT_AXIS = frozenset({C.OBS_ENTITIES, C.OBS_ENTITY_MASK, C.OBS_LAST_ACTION, C.PRESENT, C.ACTIVE, C.ACTIONS})
+
+
+def _pad_agents(x: torch.Tensor, n: int) -> torch.Tensor:
+    """Zero-pad the agent axis (dim 2) back to ``n`` slots (padded slots are inactive)."""
+    if x.shape[2] == n:
+        return x
+    pad = torch.zeros((*x.shape[:2], n - x.shape[2], *x.shape[3:]), dtype=x.dtype, device=x.device)
+    return torch.cat([x, pad], dim=2)

@@ -1,0 +1,153 @@
+"""One training run: config from the per-env defaults, periodic greedy evaluation, CSV, checkpoint.
+
+``build_config(env, method, seed=..., overrides=...)`` gives a ready ``QMIXConfig`` for MPEv2
+``env`` (training in-domain); ``run(config, total_env_steps=..., test_interval=..., out_dir=...)``
+trains until the budget, evaluates every ``test_interval`` env steps (in-domain, greedy,
+``test_episodes`` episodes), appends each evaluation to ``<out>/eval.csv`` and finally writes
+``<out>/checkpoint``. Files are written atomically (temp file / directory + rename).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+from rllib_ff.configs import RUNNER_KEYS, load_defaults, training_overrides
+from rllib_ff.qmix.constants import EPSILON, TEAM_RETURN_MEAN, TEAM_RETURN_STD
+from rllib_ff.qmix.qmix import QMIXConfig
+
+CHECKPOINT_DIR = "checkpoint"
+EVAL_CSV = "eval.csv"
+CSV_FIELDS = (
+    "env_steps",
+    "iteration",
+    "wall_s",
+    "eval_team_return_mean",
+    "eval_team_return_std",
+    "train_team_return_mean",
+    "epsilon",
+)
+
+
+def build_config(
+    env: str,
+    method: str,
+    *,
+    seed: int = 0,
+    overrides: Mapping[str, Any] | None = None,
+    num_env_runners: int = 1,
+) -> QMIXConfig:
+    """QMIXConfig for MPEv2 ``env`` and ``method`` (``rllib_ff.configs.METHODS``)."""
+    import rllib_ff  # noqa: F401 - registers the mpev2/<env> ids
+
+    values = {**training_overrides(env, method), **(overrides or {})}
+    runner = {k: values.pop(k) for k in RUNNER_KEYS if k in values}
+    test_episodes = load_defaults(env)["budget"].get("test_episodes", 15)
+    return (
+        QMIXConfig()
+        .environment(f"mpev2/{env}", env_config={"domain": "in_domain"})
+        .env_runners(num_env_runners=num_env_runners, **runner)
+        .training(**values)
+        .evaluation(evaluation_duration=test_episodes)
+        .debugging(seed=seed)
+    )
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def save_checkpoint(algo: Any, path: Path) -> Path:
+    """``algo.save_to_path`` into a temp dir, then swap it in: a crash never leaves half a checkpoint."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}."))
+    algo.save_to_path(str(tmp))
+    old = None
+    if path.exists():
+        old = path.with_name(f".{path.name}.old")
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(path, old)
+    os.replace(tmp, path)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+    return path
+
+
+def _rows_to_csv(rows: list[dict[str, Any]]) -> str:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=CSV_FIELDS)
+    writer.writeheader()
+    writer.writerows(rows)
+    return buf.getvalue()
+
+
+def run(
+    config: QMIXConfig,
+    *,
+    total_env_steps: int,
+    test_interval: int,
+    out_dir: str | os.PathLike | None = None,
+    log: Callable[[str], None] | None = None,
+    algo: Any = None,
+) -> tuple[Any, list[dict[str, Any]]]:
+    """Train to ``total_env_steps``; returns ``(algo, eval rows)``. See the module docstring."""
+    if total_env_steps <= 0 or test_interval <= 0:
+        raise ValueError(f"total_env_steps and test_interval must be positive, got {total_env_steps}, {test_interval}")
+    log = log or (lambda s: print(s, file=sys.stderr, flush=True))
+    out = Path(out_dir) if out_dir is not None else None
+    algo = algo or config.build_algo()
+    rows: list[dict[str, Any]] = []
+    start = time.time()
+    steps, next_test, last_print = 0, 0, 0.0
+
+    def evaluate(iteration: int, train_result: Mapping[str, Any]) -> None:
+        ev = algo.evaluate()["evaluation"]["env_runners"]
+        rows.append(
+            {
+                "env_steps": steps,
+                "iteration": iteration,
+                "wall_s": round(time.time() - start, 1),
+                "eval_team_return_mean": ev[TEAM_RETURN_MEAN],
+                "eval_team_return_std": ev[TEAM_RETURN_STD],
+                "train_team_return_mean": train_result.get(TEAM_RETURN_MEAN, float("nan")),
+                "epsilon": train_result.get(EPSILON, float("nan")),
+            }
+        )
+        log(f"[eval] env_steps={steps} team_return={ev[TEAM_RETURN_MEAN]:.2f} +- {ev[TEAM_RETURN_STD]:.2f}")
+        if out is not None:
+            atomic_write_text(out / EVAL_CSV, _rows_to_csv(rows))
+
+    result: Mapping[str, Any] = {}
+    evaluate(0, result)
+    next_test = test_interval
+    while steps < total_env_steps:
+        result = algo.train()
+        steps = int(result["env_runners"]["num_env_steps_sampled_lifetime"])
+        now = time.time() - start
+        if now - last_print >= 5.0 or steps >= total_env_steps:
+            last_print = now
+            train_return = result.get(TEAM_RETURN_MEAN, float("nan"))
+            log(
+                f"iter {result['training_iteration']:4d}  env_steps {steps:8d}/{total_env_steps}  "
+                f"{steps / max(now, 1e-9):7.0f} steps/s  train team_return {train_return:9.2f}  "
+                f"epsilon {result.get(EPSILON, float('nan')):.3f}"
+            )
+        if steps >= next_test or steps >= total_env_steps:
+            evaluate(result["training_iteration"], result)
+            next_test += test_interval
+    if out is not None:
+        save_checkpoint(algo, out / CHECKPOINT_DIR)
+        log(f"checkpoint: {out / CHECKPOINT_DIR}")
+    return algo, rows

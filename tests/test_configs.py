@@ -1,0 +1,176 @@
+"""The per-env defaults (``tune_configs/defaults/<env>.yaml``) and ``rllib_ff.configs``.
+
+Every file loads, covers exactly ``mpev2.ENVS``, uses only QMIXConfig fields, keeps ``common``
+at QMIXConfig's code defaults (except the per-env ``epsilon`` / ``num_envs_per_env_runner``),
+documents every key with a comment, and builds a config that validates for every method. Bad
+input (unknown method, unknown key) is a ValueError that names the file and the field.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import itertools
+import re
+from pathlib import Path
+
+import mpev2
+import pytest
+import yaml
+from mpev2 import register_rllib_envs
+from ray.tune.registry import ENV_CREATOR, _global_registry
+
+import rllib_ff.configs as configs
+from rllib_ff.configs import BUDGET_KEYS, DEFAULTS_DIR, METHODS, SECTIONS, load_defaults
+from rllib_ff.experiment import RUNNER_KEYS, build_config
+from rllib_ff.qmix.qmix import QMIXConfig
+
+#: Keys of `common` that may differ per env from QMIXConfig's code defaults.
+PER_ENV_KEYS = {"epsilon", "num_envs_per_env_runner"}
+MODEL_SECTIONS = ("common", "mlp", "attention")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _env_ids_registered() -> None:
+    # An earlier ray.shutdown() in this process drops the ids `import rllib_ff` registered
+    # (tests/test_qmix_config.py::test_env_ids_survive_ray_shutdown): register them again.
+    if not _global_registry.contains(ENV_CREATOR, "mpev2/spread"):
+        register_rllib_envs()
+
+
+def yaml_files() -> dict[str, Path]:
+    return {p.stem: p for p in sorted(DEFAULTS_DIR.glob("*.yaml"))}
+
+
+def config_fields() -> set[str]:
+    """QMIXConfig's data fields: instance attributes (not methods or properties)."""
+    return {k for k in vars(QMIXConfig()) if not k.startswith("_")}
+
+
+def test_files_equal_envs() -> None:
+    assert set(yaml_files()) == set(mpev2.ENVS)
+    assert not list(DEFAULTS_DIR.glob("*.yml")), "use the .yaml suffix"
+
+
+@pytest.mark.parametrize("env", mpev2.ENVS)
+def test_defaults_load_and_use_config_fields(env: str) -> None:
+    d = load_defaults(env)
+    assert tuple(d) == SECTIONS
+    assert set(d["budget"]) == set(BUDGET_KEYS)
+    assert all(isinstance(v, int) and v > 0 for v in d["budget"].values()), d["budget"]
+    fields = config_fields()
+    for section in MODEL_SECTIONS:
+        unknown = set(d[section]) - fields
+        assert not unknown, f"{env}.yaml {section}: {sorted(unknown)} are not QMIXConfig fields"
+    # Both backbones set the same keys (so switching method never keeps a stale value).
+    assert set(d["mlp"]) == set(d["attention"])
+    assert not set(d["common"]) & set(d["mlp"]), "a key is either common or per backbone"
+
+
+@pytest.mark.parametrize("env", mpev2.ENVS)
+def test_common_equals_code_defaults(env: str) -> None:
+    reference = QMIXConfig()
+    common = load_defaults(env)["common"]
+    assert PER_ENV_KEYS <= set(common), "the per-env keys are set explicitly"
+    for key, value in common.items():
+        if key in PER_ENV_KEYS:
+            continue
+        default = getattr(reference, key)
+        if key == "replay_buffer_config":
+            assert dict(value) == dict(default), key
+        else:
+            assert value == default and type(value) is type(default), (
+                f"{env}.yaml common.{key}={value!r} != {default!r}"
+            )
+
+
+@pytest.mark.parametrize("env, method", list(itertools.product(mpev2.ENVS, METHODS)))
+def test_build_config_validates(env: str, method: str) -> None:
+    cfg = build_config(env, method)
+    cfg.validate()
+    d = load_defaults(env)
+    expected = {**d["common"], **d[METHODS[method]["backbone"]], **METHODS[method]}
+    for key, value in expected.items():
+        assert getattr(cfg, key) == value, key
+    assert cfg.env == f"mpev2/{env}"
+    assert cfg.evaluation_duration == d["budget"]["test_episodes"]
+    assert set(RUNNER_KEYS) <= set(d["common"])
+
+
+# ---------------------------------------------------------------------------- comments
+KEY_LINE = re.compile(r"^(?P<indent>\s*)(?P<key>[A-Za-z_][\w]*):(?P<rest>.*)$")
+
+
+@pytest.mark.parametrize("env", mpev2.ENVS)
+def test_every_key_line_has_a_comment(env: str) -> None:
+    """Every key with a value carries a non-empty ``# comment`` (section headers excepted)."""
+    text = yaml_files()[env].read_text()
+    seen = 0
+    for lineno, line in enumerate(text.splitlines(), 1):
+        m = KEY_LINE.match(line)
+        if not m or line.lstrip().startswith("#"):
+            continue
+        if not m["indent"] and not m["rest"].strip():
+            assert m["key"] in SECTIONS, f"{env}.yaml:{lineno}: unknown section header {line!r}"
+            continue
+        seen += 1
+        assert re.search(r"\S\s+#\s*\S", m["rest"]), f"{env}.yaml:{lineno}: no comment on {line.strip()!r}"
+    n_keys = sum(len(v) for v in yaml.safe_load(text).values())
+    assert seen == n_keys, "every key is on its own line"
+
+
+# ---------------------------------------------------------------------------- bad input
+def test_unknown_method() -> None:
+    for call in (lambda: configs.training_overrides("spread", "qmix_rnn"), lambda: build_config("spread", "qmix_rnn")):
+        with pytest.raises(ValueError, match=r"Unknown method 'qmix_rnn'") as info:
+            call()
+        assert all(m in str(info.value) for m in METHODS)
+
+
+def test_unknown_env() -> None:
+    with pytest.raises(ValueError, match=r"Unknown env 'nope'"):
+        load_defaults("nope")
+
+
+def write_defaults(tmp_path: Path, monkeypatch, env: str = "spread", **edits: dict) -> Path:
+    """A copy of ``<env>.yaml`` in ``tmp_path`` with ``edits[section]`` merged in; DEFAULTS_DIR -> it."""
+    data = yaml.safe_load(yaml_files()[env].read_text())
+    for section, values in edits.items():
+        data.setdefault(section, {}).update(values)
+    path = tmp_path / f"{env}.yaml"
+    path.write_text(yaml.safe_dump(data))
+    monkeypatch.setattr(configs, "DEFAULTS_DIR", tmp_path)
+    return path
+
+
+@pytest.mark.parametrize(
+    "edits, field",
+    [
+        ({"common": {"hiden_dim": 8}}, "common.hiden_dim"),
+        ({"mlp": {"learning_rate": 0.1}}, "mlp.learning_rate"),
+        ({"attention": {"n_head": 2}}, "attention.n_head"),
+        ({"budget": {"total_steps": 10}}, "total_steps"),
+        ({"extra": {"lr": 0.1}}, "extra"),
+    ],
+)
+def test_unknown_key_names_file_and_field(tmp_path: Path, monkeypatch, edits: dict, field: str) -> None:
+    path = write_defaults(tmp_path, monkeypatch, **edits)
+    for call in (lambda: load_defaults("spread"), lambda: build_config("spread", "qmix_mlp")):
+        with pytest.raises(ValueError) as info:
+            call()
+        assert str(path) in str(info.value) and field in str(info.value), str(info.value)
+
+
+def test_patched_defaults_dir_is_used(tmp_path: Path, monkeypatch) -> None:
+    write_defaults(tmp_path, monkeypatch, mlp={"hidden_dim": 24})
+    assert build_config("spread", "qmix_mlp").hidden_dim == 24
+
+
+@pytest.mark.parametrize("key", ["episodes_per_sample", "validate", "evaluation_duration"])
+def test_key_build_config_cannot_apply_names_file_and_field(tmp_path: Path, monkeypatch, key: str) -> None:
+    path = write_defaults(tmp_path, monkeypatch, common={key: 3})
+    with pytest.raises(ValueError) as info:
+        build_config("spread", "qmix_mlp")
+    assert str(path) in str(info.value) and f"common.{key}" in str(info.value), str(info.value)
