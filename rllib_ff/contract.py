@@ -10,6 +10,10 @@ is a ``gymnasium.spaces.Dict`` with (see ``mpev2.core`` for MPEv2's layout):
 - ``last_action`` ``Box (A,)``: one-hot previous action, ``A`` = the ``Discrete(A)`` actions;
 - ``state`` ``Box (E, F)`` and ``state_mask`` ``Box (E,)``: global state for the mixer.
 
+Rewards and infos: every present agent receives the same team reward each step (the learner
+reads it from any agent), and every agent's info carries ``"team_return"``, the episode's team
+return so far (evaluation and all tables report it). Agents that leave are ``terminated``.
+
 Agent ids must be listed in ``possible_agents`` (the joint arrays have one slot per id) and
 all agents share one observation and action space. ``N_train`` (slots per type read by the MLP
 backbone and FlickerFusion's in-domain counts) comes from the config, else from an ``n_train``

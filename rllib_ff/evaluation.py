@@ -6,7 +6,9 @@ of the env in ``domain`` with the evaluation entry window. Episode ``i`` is rese
 ``seed + i``, actions are greedy (``forward_inference``), every agent's GRU state starts fresh
 when it appears, and all present agents are batched into one forward pass per step. Returns
 are *team* returns (the env's ``team_return`` info, one shared reward per step; the paper's
-metric), not sums over agents.
+metric), not sums over agents. The checkpoint's own config is read to refuse another MPEv2 env
+than the one it was trained on, and to carry over its shape-fixing env settings
+(``SHAPE_ENV_CONFIG_KEYS``: ``max_entities``), see :func:`evaluation_env_config`.
 
 The same loop backs ``QMIX.evaluate()``. An optional ``obs_transform(obs_batch, rng)`` runs on
 the stacked observations before the module (FlickerFusion's entity dropout plugs in here).
@@ -15,6 +17,7 @@ the stacked observations before the module (FlickerFusion's entity dropout plugs
 from __future__ import annotations
 
 import os
+import pickle
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,11 +26,17 @@ from typing import Any
 import numpy as np
 import torch
 from mpev2.pettingzoo_env import TEAM_RETURN
+from mpev2.rllib_env import ENV_ID
 from ray.rllib.core import COMPONENT_LEARNER, COMPONENT_LEARNER_GROUP, COMPONENT_RL_MODULE
 from ray.rllib.core.columns import Columns
 from ray.rllib.core.rl_module.rl_module import RLModule
+from ray.rllib.utils.checkpoints import Checkpointable
 
 from rllib_ff.qmix.constants import AGENT_MODULE
+
+#: Env-config keys of a training run that fix the observation shapes, so evaluation keeps them.
+SHAPE_ENV_CONFIG_KEYS = ("max_entities",)
+MPEV2_PREFIX = ENV_ID.format("")
 
 ObsTransform = Callable[[dict[str, np.ndarray], np.random.Generator], dict[str, np.ndarray]]
 
@@ -78,6 +87,45 @@ def load_agent_module(checkpoint: str | os.PathLike) -> RLModule:
     return module
 
 
+def checkpoint_env(checkpoint: str | os.PathLike) -> tuple[Any, dict[str, Any]] | None:
+    """``(env, env_config)`` of the config an algorithm checkpoint was built with; None if unreadable."""
+    path = Path(checkpoint) / Checkpointable.CLASS_AND_CTOR_ARGS_FILE_NAME
+    try:
+        with open(path, "rb") as f:
+            config = pickle.load(f)["ctor_args_and_kwargs"][0][0]
+    except (OSError, pickle.UnpicklingError, EOFError, KeyError, IndexError, TypeError, AttributeError, ImportError):
+        return None
+    if not isinstance(config, Mapping):
+        return None
+    return config.get("env"), dict(config.get("env_config") or {})
+
+
+def evaluation_env_config(checkpoint: str | os.PathLike, env: str, domain: str) -> dict[str, Any]:
+    """The ``MPEv2Env`` config :func:`evaluate` uses: ``env``, ``domain``, the evaluation window and the
+    checkpoint's ``SHAPE_ENV_CONFIG_KEYS``; ``ValueError`` if it was trained on another MPEv2 env."""
+    import mpev2
+
+    mpev2.domains.check_env(env)
+    config: dict[str, Any] = {"env": env, "domain": domain, "evaluation": True}
+    trained = checkpoint_env(checkpoint)
+    if trained is None:
+        return config
+    trained_env, trained_config = trained
+    if isinstance(trained_env, str) and trained_env.startswith(MPEV2_PREFIX):
+        trained_name = trained_env[len(MPEV2_PREFIX) :]
+    elif trained_env is mpev2.MPEv2Env:
+        trained_name = trained_config.get("env")
+    else:
+        return config  # not recognisably MPEv2 (e.g. a custom id): nothing to check against
+    if trained_name != env:
+        raise ValueError(
+            f"checkpoint {str(checkpoint)!r} was trained on MPEv2 env {trained_name!r}, not {env!r}; "
+            "evaluate it on the env it was trained on"
+        )
+    config.update({k: trained_config[k] for k in SHAPE_ENV_CONFIG_KEYS if k in trained_config})
+    return config
+
+
 def run_episodes(
     module: RLModule,
     env_factory: Callable[[], Any],
@@ -85,8 +133,12 @@ def run_episodes(
     episodes: int,
     seed: int,
     obs_transform: ObsTransform | None = None,
+    frames: list[np.ndarray] | None = None,
 ) -> list[float]:
-    """Team returns of ``episodes`` greedy episodes; episode ``i`` is reset with ``seed + i``."""
+    """Team returns of ``episodes`` greedy episodes; episode ``i`` is reset with ``seed + i``.
+
+    With ``frames`` (a list), ``env.render()`` is appended after the reset and after every step.
+    """
     if not isinstance(episodes, int) or episodes <= 0:
         raise ValueError(f"episodes must be a positive int, got {episodes!r}")
     env = env_factory()
@@ -95,6 +147,8 @@ def run_episodes(
     returns = []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
+        if frames is not None:
+            frames.append(env.render())
         hidden: dict[str, dict[str, torch.Tensor]] = {}
         info: Mapping = {}
         done = False
@@ -114,9 +168,16 @@ def run_episodes(
             state_out = out[Columns.STATE_OUT]
             hidden = {a: {k: state_out[k][j] for k in state_out} for j, a in enumerate(ids)}
             obs, _, terms, truncs, infos = env.step(dict(zip(ids, actions)))
+            if frames is not None:
+                frames.append(env.render())
             if infos:
                 info = next(iter(infos.values()))
             done = bool(terms.get("__all__") or truncs.get("__all__"))
+        if TEAM_RETURN not in info:
+            raise ValueError(
+                f"the env's step infos carry no {TEAM_RETURN!r} (the episode's team return so far), which "
+                f"evaluation reports; got info keys {sorted(info)}"
+            )
         returns.append(float(info[TEAM_RETURN]))
     if hasattr(env, "close"):
         env.close()
@@ -136,9 +197,33 @@ def evaluate(
     import mpev2
 
     module = load_agent_module(checkpoint)
+    env_config = evaluation_env_config(checkpoint, env, domain)
 
     def factory() -> Any:
-        return mpev2.MPEv2Env({"env": env, "domain": domain, "evaluation": True})
+        return mpev2.MPEv2Env(env_config)
 
     returns = run_episodes(module, factory, episodes=episodes, seed=seed, obs_transform=obs_transform)
     return EvalResult(env, domain, seed, returns)
+
+
+def render_episode(
+    checkpoint: str | os.PathLike,
+    env: str,
+    domain: str,
+    path: str | os.PathLike,
+    *,
+    seed: int = 0,
+    fps: int = 10,
+    obs_transform: ObsTransform | None = None,
+) -> Path:
+    """Write a GIF/MP4 of one greedy episode of the checkpoint's team in ``domain``."""
+    import mpev2
+    from mpev2.render import write_animation
+
+    module = load_agent_module(checkpoint)
+    env_config = {**evaluation_env_config(checkpoint, env, domain), "render_mode": "rgb_array"}
+    frames: list[np.ndarray] = []
+    run_episodes(
+        module, lambda: mpev2.MPEv2Env(env_config), episodes=1, seed=seed, obs_transform=obs_transform, frames=frames
+    )
+    return write_animation(frames, path, fps=fps)

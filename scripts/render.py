@@ -2,7 +2,10 @@
 
     python scripts/render.py --env tag --domain ood2 --out tag.gif [--policy random|heuristic]
                              [--seed 0] [--train-window] [--fps 10]
+    python scripts/render.py --checkpoint runs/x/checkpoint --env spread --domain ood1 --out x.gif
 
+With ``--checkpoint`` the trained team acts greedily (``rllib_ff``); otherwise a random or
+heuristic policy.
 Uses the evaluation entry window (entities enter in ``[10, t_max - 10)``) unless
 ``--train-window``. Entities that entered mid-episode are drawn with a black ring.
 """
@@ -29,9 +32,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--train-window", action="store_true", help="entry steps from [0, t_max)")
     p.add_argument("--fps", type=int, default=10)
+    p.add_argument("--checkpoint", default=None, help="an rllib_ff checkpoint: render the trained team")
     args = p.parse_args(argv)
     if not args.out.lower().endswith((".gif", ".mp4")):
         p.error(f"--out must end in .gif or .mp4, got {args.out!r}")
+    if args.checkpoint:
+        from rllib_ff.evaluation import render_episode
+
+        out = render_episode(args.checkpoint, args.env, args.domain, args.out, seed=args.seed, fps=args.fps)
+        print(f"wrote {out} ({args.env} {args.domain}, trained team from {args.checkpoint})")
+        return 0
     frames = rollout_frames(args.env, args.domain, seed=args.seed, policy=args.policy, evaluation=not args.train_window)
     out = write_animation(frames, args.out, fps=args.fps)
     print(f"wrote {out} ({len(frames)} frames, {args.env} {args.domain}, {args.policy} policy)")

@@ -70,6 +70,7 @@ EVAL_SEED_OFFSET = 10_000
 QMIX_STATE = "qmix"
 TEAM_RETURNS = "team_returns"
 SAMPLE_TAG = "qmix_sample"
+RESTORE_SYNC_TIMEOUT_S = 60.0
 
 
 def policy_mapping_fn(agent_id: Any, episode: Any = None, **kwargs: Any) -> str:
@@ -124,6 +125,7 @@ class QMIXConfig(AlgorithmConfig):
         self.policies = {AGENT_MODULE}
         self.policy_mapping_fn = policy_mapping_fn
         self._env_info: EnvInfo | None = None
+        self._env_info_key: str | None = None
 
     @override(AlgorithmConfig)
     def training(
@@ -214,14 +216,16 @@ class QMIXConfig(AlgorithmConfig):
         self.env_info()  # checks the observation contract
 
     def env_info(self) -> EnvInfo:
-        """:class:`EnvInfo` of the configured env (built once, checked against the contract)."""
-        if self._env_info is None:
+        """:class:`EnvInfo` of the configured env (built once per env / env_config / n_train)."""
+        key = repr((self.env, sorted((self.env_config or {}).items(), key=str), self.n_train))
+        if self._env_info is None or self._env_info_key != key:
             env = make_env(self.env, self.env_config)
             try:
                 self._env_info = inspect_env(env, n_train=self.n_train)
             finally:
                 if hasattr(env, "close"):
                     env.close()
+            self._env_info_key = key
         return self._env_info
 
     # ------------------------------------------------------------------ modules
@@ -454,11 +458,26 @@ class QMIX(Algorithm):
 
     # ------------------------------------------------------------------ checkpoints
     @override(Algorithm)
+    def restore_from_path(self, path: Any, *args: Any, **kwargs: Any) -> None:
+        super().restore_from_path(path, *args, **kwargs)
+        # RLlib's own sync after a restore does not wait and can be dropped while setup()'s sync
+        # is in flight: push the restored weights to the runners and wait for it.
+        self.env_runner_group.sync_weights(
+            from_worker_or_learner_group=self.learner_group,
+            policies=[AGENT_MODULE],
+            inference_only=True,
+            timeout_seconds=RESTORE_SYNC_TIMEOUT_S,
+        )
+
+    @override(Algorithm)
     def get_state(self, *args: Any, **kwargs: Any) -> dict[str, Any]:
         state = super().get_state(*args, **kwargs)
         own = {
             "episodes_at_last_target_update": self._episodes_at_last_target_update,
             "num_target_updates": self._num_target_updates,
+            # The target-update clock counts episodes added to the replay: keep it across restores.
+            "num_episodes_added": self.replay.num_episodes_added,
+            "num_env_steps_added": self.replay.num_env_steps_added,
         }
         if self.config.store_buffer_in_checkpoints:
             own["replay"] = self.replay.get_state()
@@ -472,6 +491,9 @@ class QMIX(Algorithm):
         if own:
             if "replay" in own:
                 self.replay.set_state(own["replay"])
+            else:
+                self.replay.num_episodes_added = own.get("num_episodes_added", own["episodes_at_last_target_update"])
+                self.replay.num_env_steps_added = own.get("num_env_steps_added", 0)
             self._episodes_at_last_target_update = own["episodes_at_last_target_update"]
             self._num_target_updates = own["num_target_updates"]
 

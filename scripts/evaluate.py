@@ -1,0 +1,110 @@
+"""Evaluate a trained checkpoint's agent module, greedily, in several MPEv2 domains.
+
+    python scripts/evaluate.py --checkpoint runs/spread_mlp/checkpoint --env spread \\
+        --domains in_domain,ood1,ood2 --episodes 15 --seed 0 --out results.json
+
+Each domain runs ``--episodes`` episodes with ``rllib_ff.evaluate`` (the agent RLModule alone,
+the evaluation entry window, episode ``i`` reset with seed ``seed + i``). Prints one row per
+domain (team return mean +- std, min, max, episodes) and writes ``--out`` atomically (temp
+file + rename) as JSON::
+
+    {"checkpoint": ..., "env": ..., "episodes": ..., "seed": ...,
+     "results": {<domain>: {"team_return_mean": ..., "team_return_std": ..., "team_return_min": ...,
+                            "team_return_max": ..., "episodes": ..., "team_returns": [...], ...}}}
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import mpev2
+
+from rllib_ff.evaluation import EvalResult, agent_module_path, evaluate
+from rllib_ff.experiment import atomic_write_text
+
+HEADER = ("domain", "team return mean +- std", "min", "max", "episodes")
+
+
+def parse_domains(value: str) -> list[str]:
+    """``"in_domain,ood1"`` -> ``["in_domain", "ood1"]``; unknown or repeated names are errors."""
+    domains = [d.strip() for d in value.split(",") if d.strip()]
+    if not domains:
+        raise argparse.ArgumentTypeError(f"no domain given in {value!r}; allowed: {','.join(mpev2.DOMAINS)}")
+    for d in domains:
+        if d not in mpev2.DOMAINS:
+            raise argparse.ArgumentTypeError(f"unknown domain {d!r}; allowed: {','.join(mpev2.DOMAINS)}")
+    if len(set(domains)) != len(domains):
+        raise argparse.ArgumentTypeError(f"domain listed twice in {value!r}")
+    return domains
+
+
+def positive_int(value: str) -> int:
+    try:
+        n = int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive int, got {value!r}") from None
+    if n <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive int, got {value!r}")
+    return n
+
+
+def format_table(results: list[EvalResult]) -> str:
+    rows = [HEADER] + [
+        (
+            r.domain,
+            f"{r.mean:.2f} +- {r.std:.2f}",
+            f"{min(r.returns):.2f}",
+            f"{max(r.returns):.2f}",
+            str(len(r.returns)),
+        )
+        for r in results
+    ]
+    widths = [max(len(row[i]) for row in rows) for i in range(len(HEADER))]
+    lines = [" | ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip() for row in rows]
+    lines.insert(1, "-+-".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", required=True, help="algorithm checkpoint directory (e.g. <run>/checkpoint)")
+    p.add_argument("--env", required=True, choices=mpev2.ENVS)
+    p.add_argument(
+        "--domains",
+        type=parse_domains,
+        default=list(mpev2.DOMAINS),
+        help=f"comma-separated, from {','.join(mpev2.DOMAINS)} (default: all)",
+    )
+    p.add_argument("--episodes", type=positive_int, default=15, help="episodes per domain")
+    p.add_argument("--seed", type=int, default=0, help="episode i of every domain is reset with seed + i")
+    p.add_argument("--out", default=None, help="JSON file to write (optional)")
+    args = p.parse_args(argv)
+    try:
+        agent_module_path(args.checkpoint)
+    except FileNotFoundError as e:
+        p.error(f"--checkpoint: {e}")
+
+    results = [evaluate(args.checkpoint, args.env, d, episodes=args.episodes, seed=args.seed) for d in args.domains]
+    print(f"{args.env}: greedy team return over {args.episodes} episodes per domain (seed {args.seed})")
+    print(format_table(results))
+    if args.out is not None:
+        data = {
+            "checkpoint": str(Path(args.checkpoint).resolve()),
+            "env": args.env,
+            "episodes": args.episodes,
+            "seed": args.seed,
+            "results": {r.domain: r.summary() for r in results},
+        }
+        atomic_write_text(Path(args.out), json.dumps(data, indent=2) + "\n")
+        print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
