@@ -385,3 +385,16 @@ def test_target_networks(backbone: str) -> None:
 def test_agent_bad_config(overrides: dict, key: str) -> None:
     with pytest.raises(ValueError, match=key):
         build_agent(**overrides)
+
+
+def test_own_query_attention_equals_multihead_attention():
+    """The folded single-query attention gives nn.MultiheadAttention's result with its parameters."""
+    from rllib_ff.modules.agent import _AttentionEncoder
+
+    torch.manual_seed(0)
+    enc = _AttentionEncoder(6, 5, 32, 4)
+    tokens = torch.randn(10, 14, 32)
+    ignore = torch.rand(10, 14) > 0.5
+    ignore[:, 0] = False
+    ref, _ = enc.attn(tokens[:, :1], tokens, tokens, key_padding_mask=ignore, need_weights=False)
+    torch.testing.assert_close(enc._own_query_attention(tokens[:, 0], tokens, ignore), ref[:, 0], rtol=1e-5, atol=1e-6)

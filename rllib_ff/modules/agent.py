@@ -55,6 +55,8 @@ modules and from ``get_state(inference_only=True)`` (``InferenceOnlyAPI``).
 
 from __future__ import annotations
 
+import math
+
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -140,10 +142,32 @@ class _AttentionEncoder(nn.Module):
         ignore = ~mask.reshape(-1, n_rows)
         # The own row always counts as present (also guards all-padding learner rows against NaN).
         ignore[:, 0] = False
-        own = tokens[:, :1]
-        att, _ = self.attn(own, tokens, tokens, key_padding_mask=ignore, need_weights=False)
-        x = torch.cat([att[:, 0], own[:, 0], last_action.reshape(-1, last_action.shape[-1])], dim=-1)
+        own = tokens[:, 0]
+        att = self._own_query_attention(own, tokens, ignore)
+        x = torch.cat([att, own, last_action.reshape(-1, last_action.shape[-1])], dim=-1)
         return torch.relu(self.fc(x)).reshape(*lead, -1)
+
+    def _own_query_attention(self, own: torch.Tensor, tokens: torch.Tensor, ignore: torch.Tensor) -> torch.Tensor:
+        """``self.attn(own, tokens, tokens, key_padding_mask=ignore)`` for the single query ``own``.
+
+        Same parameters and result as ``nn.MultiheadAttention``, cheaper for one query: the key
+        projection is folded into the query (``q W_k . token``; the key bias adds the same
+        score to every row and cancels in the softmax) and the value projection is applied
+        after the weighted sum of tokens (the weights sum to 1, so the value bias passes as is).
+        """
+        attn = self.attn
+        m, hid = own.shape
+        heads = attn.num_heads
+        d = hid // heads
+        w_q, w_k, w_v = attn.in_proj_weight.split(hid)
+        b_q, _, b_v = attn.in_proj_bias.split(hid)
+        q = (own @ w_q.T + b_q).view(m, heads, d)
+        u = torch.einsum("mhd,hdk->mhk", q, w_k.view(heads, d, hid))  # query folded through W_k
+        scores = torch.einsum("mhk,mek->mhe", u, tokens) / math.sqrt(d)
+        weights = torch.softmax(scores.masked_fill(ignore[:, None, :], float("-inf")), dim=-1)
+        context = torch.einsum("mhe,mek->mhk", weights, tokens)
+        values = torch.einsum("mhk,hdk->mhd", context, w_v.view(heads, d, hid)) + b_v.view(heads, d)
+        return attn.out_proj(values.reshape(m, hid))
 
 
 class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI):
@@ -235,10 +259,13 @@ class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI
             resets = (resets != 0).to(x.device).unsqueeze(-1)  # [B, T, 1]
         gru = nets["gru"]
         hs = []
-        for i in range(t):
-            if resets is not None:
-                h = torch.where(resets[:, i], h0, h)
-            h = gru(x[:, i], h)
+        # unbind, not x[:, i]: each slice's backward would zero-fill a full [B, T, H] gradient.
+        steps = x.unbind(1)
+        reset_steps = resets.unbind(1) if resets is not None else [None] * t
+        for xi, ri in zip(steps, reset_steps):
+            if ri is not None:
+                h = torch.where(ri, h0, h)
+            h = gru(xi, h)
             hs.append(h)
         q = nets["head"](torch.stack(hs, dim=1))  # [B, T, A]
         return {QF_PREDS: q, Columns.STATE_OUT: {HIDDEN_STATE: h}}

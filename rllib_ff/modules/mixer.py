@@ -2,8 +2,10 @@
 
 - :class:`QMixer`: the monotonic hypernetwork mixer of Rashid et al. (2018). Mixing weights
   are produced from the global state and made non-negative (``"abs"``: ``|w|``; ``"softmax"``:
-  the first layer's weights are a softmax over the present agents, the final layer's a softmax
-  over the embedding), so ``q_tot`` is monotonic in every agent's Q.
+  the first layer's weights are a softmax over the present agents, the final layer's ``|w|``),
+  so ``q_tot`` is monotonic in every agent's Q. The final layer is never normalised: the ELU
+  hidden layer is bounded below by -1, so convex final weights could not reach the large
+  negative team returns of MPEv2 (measured: Q_tot stuck near V(s), the policy degrading).
 - :class:`VDNMixer`: ``q_tot = sum of the present agents' Q`` (no parameters).
 - :func:`state_features`: the masked, flattened global state ``[.., E * F]`` fed to a mixer.
 - :class:`MixerModule`: a ``TorchRLModule`` wrapping one of the mixers plus a target copy. It
@@ -98,7 +100,7 @@ class QMixer(nn.Module):
         embed_dim: mixing embedding width.
         hypernet_embed: hidden width of the weight hypernetworks.
         activation: ``"abs"`` (``|w|``) or ``"softmax"`` (``w1``: softmax over the present
-            agents; ``w_final``: softmax over the embedding).
+            agents; ``w_final``: ``|w|``).
     """
 
     def __init__(
@@ -154,7 +156,7 @@ class QMixer(nn.Module):
             # A finite fill (not -inf) keeps all-absent steps (and their gradients) NaN-free;
             # exp(min - max) underflows to exactly 0 whenever one agent is present.
             w1 = w1.masked_fill(~present.unsqueeze(-1), torch.finfo(w1.dtype).min).softmax(dim=-2)
-            w_final = w_final.softmax(dim=-2)
+            w_final = w_final.abs()
         w1 = w1 * keep  # absent agents' rows contribute nothing
 
         b1 = self.hyper_b1(state)  # [.., embed]

@@ -1,0 +1,535 @@
+"""End-to-end QMIX training throughput on MPEv2 Spread (in-domain) against RLlib's sampling-only rate.
+
+What is measured (all in ONE run, one method after the other, each on a fresh algorithm)
+-------------------------------------------------------------------------------------
+For every method (default: QMIX-MLP and QMIX-Attention) the config is exactly
+``rllib_ff.experiment.build_config("spread", method, seed=0)`` (paper defaults: one remote env
+runner with 8 envs, batches of 32 episodes, 1 update per iteration), on
+``ray.init(num_cpus=2, include_dashboard=False)``.
+
+- **end-to-end** (sampling plus learning): the algorithm is built (build time is excluded), then
+  warmed up with ``--warmup-iters`` ``algo.train()`` calls, continued until the replay holds at
+  least ``train_batch_size`` episodes and the learner has made its first update, so every call of
+  the measured window samples AND updates. The window is a run of ``algo.train()`` calls lasting
+  ``--seconds`` (summed wall time of the calls only); the rate is the increase of
+  ``num_env_steps_sampled_lifetime`` over the window divided by that time. The learner updates in
+  the window are counted (replay batches drawn) and printed with the ``num_updates`` of
+  ``result["learners"]``.
+- **sampling-only**: right after, the same algorithm's env runner (same QMIX agent module, same
+  weights and epsilon, no learning) runs ``runner.sample(num_episodes=8)`` (then ``get_metrics()``,
+  dropped, as the training loop does, so that metrics do not pile up on the runner) through
+  ``foreach_env_runner`` for ``--seconds``; rate = env steps of the returned episodes / driver wall
+  time of the calls (the rate inside ``sample`` alone, timed on the runner, is printed too).
+- **ratio** end-to-end / sampling-only, and the target per method: >= 600 env steps/s end-to-end
+  (the paper's GPU rig: 646), stretch 1,500.
+- **where the time goes** per iteration of the window (mean ms), timed in this script around the
+  algorithm's own calls (instance wrappers, no library change). On the driver: sampling (fetching
+  the runner's result; with ``overlap_sampling`` mostly a wait), replay batch, learner (updates and
+  target copies), weight sync, runner state sync (RLlib's ``sync_env_runner_states`` after each
+  ``training_step``: it queues behind the sample in flight, so with overlap this is where the driver
+  waits) and the rest of ``algo.train()``. On the env runner (its own clock, through wrappers
+  installed on it): RLlib's ``sample()``, QMIX's episode-to-arrays conversion and ``get_metrics()``.
+  From these: the rate a perfectly overlapped loop could reach (iteration = max(driver work
+  without waits, runner work)), an estimate, not a measurement. ``result["timers"]`` of the last
+  window iteration is printed beside them; RLlib's timers are EMAs (coefficient 0.01), so the first
+  (slow) calls dominate them in a short run.
+- **memory**: the driver's peak RSS (``resource.getrusage(RUSAGE_SELF).ru_maxrss``; the driver
+  holds the local learner and the replay; a process-lifetime peak, so a later method's figure
+  includes the earlier ones) and the env runner actor's own peak RSS (asked for through
+  ``foreach_env_runner``), in MiB, plus their total; and the replay's size now and extrapolated
+  to its capacity.
+
+Usage: ``.venv/bin/python scripts/bench_train.py [--seconds 60] [--warmup-iters 5]
+[--methods qmix_mlp qmix_attention] [--quick]``. Use an otherwise idle machine: the header
+prints the load average at the start.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import resource
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from importlib import metadata
+from typing import Any
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+ENV = "spread"
+SEED = 0
+NUM_CPUS = 2
+SAMPLE_EPISODES = 8  # episodes per sampling-only call (= envs per runner: one episode per env)
+TARGET = 600.0
+PAPER_RATE = 646.0
+STRETCH = 1500.0
+DEFAULT_SECONDS = 60.0
+QUICK_SECONDS = 10.0
+
+#: Benchmarked methods, one row each: (method of ``rllib_ff.configs.METHODS``, baseline method or
+#: None). A FlickerFusion method is one more row, e.g. ``("ff_qmix_mlp", "qmix_mlp")``: the
+#: overhead % of the variant against its baseline is then printed when both run.
+METHOD_ROWS: tuple[tuple[str, str | None], ...] = (
+    ("qmix_mlp", None),
+    ("qmix_attention", None),
+)
+
+# Driver-side phases of one iteration, timed around the algorithm's own calls. With overlapped
+# sampling, SAMPLING and STATE_SYNC are mostly waits for the env runner.
+SAMPLING, REPLAY, LEARNER, SYNC, STATE_SYNC = "sampling", "replay batch", "learner", "weight sync", "runner state sync"
+PHASES = (SAMPLING, REPLAY, LEARNER, SYNC, STATE_SYNC)
+# Env-runner-side work, timed on the runner: RLlib's sample(), episode -> arrays, get_metrics().
+R_SAMPLE, R_CONVERT, R_METRICS = "sample", "episode->arrays", "get_metrics"
+RUNNER_PHASES = (R_SAMPLE, R_CONVERT, R_METRICS)
+RUNNER_STATS = "_bench_train_stats"
+
+
+def mib_from_kib(kib: float) -> float:
+    return kib / 1024.0
+
+
+def peak_rss_mib() -> float:
+    """This process's peak RSS in MiB (``ru_maxrss`` is in KiB on Linux)."""
+    return mib_from_kib(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+
+
+# ---------------------------------------------------------------------- run on the env runner
+def runner_peak_rss_mib(runner: Any) -> float:
+    import resource as _resource
+
+    return _resource.getrusage(_resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def runner_sample_only(runner: Any, num_episodes: int) -> tuple[int, float]:
+    """Plain ``runner.sample`` (no conversion, no learning); returns (env steps, seconds inside sample).
+
+    ``get_metrics()`` follows (its result dropped), as in the training loop: without it the runner's
+    metrics pile up (~3 MiB of RSS per 800-step call measured here) and would inflate its peak RSS.
+    """
+    import time as _time
+
+    t0 = _time.perf_counter()
+    episodes = runner.sample(num_episodes=num_episodes)
+    inside = _time.perf_counter() - t0
+    runner.get_metrics()
+    return sum(ep.env_steps() for ep in episodes), inside
+
+
+def runner_instrument(runner: Any) -> bool:
+    """On the env runner: time ``runner.sample``, ``runner.get_metrics`` and QMIX's episode conversion.
+
+    Instance attributes of the runner and the ``episode_to_arrays`` global of ``rllib_ff.qmix.qmix``
+    in the runner's process (the algorithm's sampling function reads it at call time); seconds and
+    calls accumulate in ``runner._bench_train_stats``. Returns whether the conversion could be timed.
+    """
+    import time as _time
+
+    import rllib_ff.qmix.qmix as qmix_module
+
+    stats = {name: [0.0, 0] for name in (R_SAMPLE, R_CONVERT, R_METRICS)}
+    setattr(runner, RUNNER_STATS, stats)
+
+    def timed(name: str, fn: Any) -> Any:
+        def wrapper(*args: Any, **kwargs: Any) -> Any:
+            t0 = _time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                stats[name][0] += _time.perf_counter() - t0
+                stats[name][1] += 1
+
+        wrapper.__wrapped__ = fn
+        return wrapper
+
+    runner.sample = timed(R_SAMPLE, runner.sample)
+    runner.get_metrics = timed(R_METRICS, runner.get_metrics)
+    convert = getattr(qmix_module, "episode_to_arrays", None)
+    if convert is None:
+        return False
+    qmix_module.episode_to_arrays = timed(R_CONVERT, getattr(convert, "__wrapped__", convert))
+    return True
+
+
+def runner_stats(runner: Any) -> dict[str, tuple[float, int]]:
+    return {k: (v[0], v[1]) for k, v in getattr(runner, RUNNER_STATS, {}).items()}
+
+
+# ---------------------------------------------------------------------- timing wrappers
+@dataclass
+class PhaseTimer:
+    """Seconds per phase and call counts, accumulated by wrappers around the algorithm's calls."""
+
+    seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys(PHASES, 0.0))
+    calls: dict[str, int] = field(default_factory=lambda: dict.fromkeys(PHASES, 0))
+
+    def wrap(self, phase: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.seconds[phase] += time.perf_counter() - t0
+                self.calls[phase] += 1
+
+        return timed
+
+    def snapshot(self) -> tuple[dict[str, float], dict[str, int]]:
+        return dict(self.seconds), dict(self.calls)
+
+
+def instrument(algo: Any) -> PhaseTimer:
+    """Time the algorithm's sampling, replay sampling, learner calls and weight sync (instance attributes)."""
+    timer = PhaseTimer()
+    algo._sample = timer.wrap(SAMPLING, algo._sample)
+    algo.replay.sample = timer.wrap(REPLAY, algo.replay.sample)
+    algo._on_learners = timer.wrap(LEARNER, algo._on_learners)
+    group = algo.env_runner_group
+    group.sync_weights = timer.wrap(SYNC, group.sync_weights)
+    group.sync_env_runner_states = timer.wrap(STATE_SYNC, group.sync_env_runner_states)
+    return timer
+
+
+# ---------------------------------------------------------------------- one method
+@dataclass
+class Result:
+    method: str
+    baseline: str | None
+    overlap: Any = None
+    build_s: float = 0.0
+    warmup_iters: int = 0
+    warmup_s: float = 0.0
+    replay_at_start: int = 0
+    train_batch_size: int = 0
+    iters: int = 0
+    steps: int = 0
+    wall_s: float = 0.0
+    updates: int = 0
+    result_updates: int = 0
+    target_updates: int = 0
+    phase_s: dict[str, float] = field(default_factory=dict)
+    runner_s: dict[str, float] = field(default_factory=dict)
+    timers: dict[str, float] = field(default_factory=dict)
+    sample_steps: int = 0
+    sample_wall_s: float = 0.0
+    sample_inside_s: float = 0.0
+    sample_calls: int = 0
+    driver_rss_mib: float = 0.0
+    runner_rss_mib: float = 0.0
+    runner_rss_e2e_mib: float = 0.0
+    replay_episodes: int = 0
+    replay_mib: float = 0.0
+    replay_capacity: int = 0
+
+    @property
+    def rate(self) -> float:
+        return self.steps / self.wall_s if self.wall_s > 0 else 0.0
+
+    @property
+    def sample_rate(self) -> float:
+        return self.sample_steps / self.sample_wall_s if self.sample_wall_s > 0 else 0.0
+
+    @property
+    def ratio(self) -> float:
+        return self.rate / self.sample_rate if self.sample_rate > 0 else 0.0
+
+    @property
+    def steps_per_iter(self) -> float:
+        return self.steps / max(self.iters, 1)
+
+    @property
+    def driver_ms(self) -> dict[str, float]:
+        """Mean ms per iteration of each driver phase; ``other`` = the rest of ``algo.train()``."""
+        n = max(self.iters, 1)
+        out = {p: 1e3 * self.phase_s.get(p, 0.0) / n for p in PHASES}
+        out["other"] = 1e3 * self.wall_s / n - sum(out.values())
+        return out
+
+    @property
+    def runner_ms(self) -> dict[str, float]:
+        n = max(self.iters, 1)
+        return {p: 1e3 * self.runner_s[p] / n for p in RUNNER_PHASES if p in self.runner_s}
+
+    @property
+    def driver_busy_ms(self) -> float:
+        """Driver work per iteration that does not wait for the runner (learning and bookkeeping)."""
+        ms = self.driver_ms
+        return sum(v for k, v in ms.items() if k not in (SAMPLING, STATE_SYNC))
+
+    @property
+    def runner_busy_ms(self) -> float:
+        return sum(self.runner_ms.values())
+
+    @property
+    def bound_rate(self) -> float:
+        """Env steps/s if runner work and driver work overlapped perfectly (the slower one sets the pace)."""
+        it_ms = max(self.driver_busy_ms, self.runner_busy_ms)
+        return self.steps_per_iter / (it_ms / 1e3) if it_ms > 0 else 0.0
+
+
+def lifetime_steps(result: dict[str, Any]) -> int:
+    return int(result["env_runners"]["num_env_steps_sampled_lifetime"])
+
+
+def result_num_updates(result: dict[str, Any]) -> int:
+    from rllib_ff.qmix.constants import NUM_UPDATES
+
+    value = result.get("learners", {}).get("__all_modules__", {}).get(NUM_UPDATES, 0)
+    try:
+        return int(value)
+    except (TypeError, ValueError):
+        return 0
+
+
+def replay_nbytes(replay: Any) -> int:
+    episodes = getattr(replay, "_episodes", ())
+    return sum(int(getattr(v, "nbytes", 0)) for ep in episodes for v in ep.values())
+
+
+def on_runner(algo: Any, fn: Callable[[Any], Any]) -> Any:
+    """``fn(runner)`` on the one remote env runner; its value."""
+    (value,) = algo.env_runner_group.foreach_env_runner(fn, local_env_runner=False)
+    return value
+
+
+def bench_method(method: str, baseline: str | None, *, seconds: float, warmup_iters: int, log: Callable) -> Result:
+    from rllib_ff.experiment import build_config
+
+    config = build_config(ENV, method, seed=SEED)
+    if config.num_env_runners != 1:
+        raise RuntimeError(f"expected num_env_runners=1, got {config.num_env_runners}")
+    res = Result(method, baseline, train_batch_size=int(config.train_batch_size))
+    res.replay_capacity = int(config.replay_buffer_config["capacity"])
+    res.overlap = getattr(config, "overlap_sampling", None)
+    log(
+        f"config: {ENV} {config.env_config.get('domain')}, backbone={config.backbone}, "
+        f"num_env_runners={config.num_env_runners}, {config.num_envs_per_env_runner} envs/runner, "
+        f"{config.episodes_per_sample} episodes/iteration, train_batch_size={config.train_batch_size} episodes, "
+        f"{config.num_updates_per_iteration} update(s)/iteration, replay capacity {res.replay_capacity} episodes, "
+        f"overlap_sampling={res.overlap}"
+    )
+    t0 = time.perf_counter()
+    algo = config.build_algo()
+    res.build_s = time.perf_counter() - t0
+    try:
+        timer = instrument(algo)
+        timed_conversion = on_runner(algo, runner_instrument)
+        # Warm-up: the asked iterations, then until the replay is full enough and one update happened.
+        max_warmup = warmup_iters + -(-res.train_batch_size // max(config.episodes_per_sample, 1)) + 3
+        last: dict[str, Any] = {}
+        t0 = time.perf_counter()
+        while res.warmup_iters < max_warmup:
+            done = res.warmup_iters >= warmup_iters
+            if done and len(algo.replay) >= res.train_batch_size and timer.calls[REPLAY] > 0:
+                break
+            last = algo.train()
+            res.warmup_iters += 1
+        res.warmup_s = time.perf_counter() - t0
+        res.replay_at_start = len(algo.replay)
+        if res.replay_at_start < res.train_batch_size or timer.calls[REPLAY] == 0:
+            raise RuntimeError(f"warm-up did not reach learning: replay {res.replay_at_start} episodes")
+        log(
+            f"build {res.build_s:.1f} s (excluded); warm-up {res.warmup_iters} iterations in {res.warmup_s:.1f} s; "
+            f"replay holds {res.replay_at_start} episodes (>= train_batch_size {res.train_batch_size}) "
+            "at the start of the window"
+        )
+        # Measured window.
+        phases0, calls0 = timer.snapshot()
+        # Counted in the window: it waits for the warm-up's sample still in flight (overlapped sampling).
+        t0 = time.perf_counter()
+        runner0 = on_runner(algo, runner_stats)
+        res.wall_s += time.perf_counter() - t0
+        targets0 = algo._num_target_updates
+        steps0 = lifetime_steps(last)
+        result: dict[str, Any] = {}
+        while res.iters == 0 or res.wall_s < seconds:
+            t0 = time.perf_counter()
+            result = algo.train()
+            res.wall_s += time.perf_counter() - t0
+            res.iters += 1
+            res.result_updates += result_num_updates(result)
+        phases1, calls1 = timer.snapshot()
+        res.steps = lifetime_steps(result) - steps0
+        res.updates = calls1[REPLAY] - calls0[REPLAY]
+        res.target_updates = algo._num_target_updates - targets0
+        res.phase_s = {p: phases1[p] - phases0[p] for p in PHASES}
+        res.timers = {k: float(v) for k, v in result.get("timers", {}).items()}
+        # The runner's work for the window's iterations (this call queues behind a sample still in flight).
+        runner1 = on_runner(algo, runner_stats)
+        res.runner_s = {k: runner1[k][0] - runner0[k][0] for k in runner1}
+        if not timed_conversion:
+            res.runner_s.pop(R_CONVERT, None)
+        res.runner_rss_e2e_mib = on_runner(algo, runner_peak_rss_mib)
+        # Sampling only: the same env runner, module and weights; no learning (first call not counted).
+        on_runner(algo, lambda r: runner_sample_only(r, SAMPLE_EPISODES))
+        while res.sample_calls == 0 or res.sample_wall_s < seconds:
+            t0 = time.perf_counter()
+            steps, inside = on_runner(algo, lambda r: runner_sample_only(r, SAMPLE_EPISODES))
+            res.sample_wall_s += time.perf_counter() - t0
+            res.sample_inside_s += inside
+            res.sample_steps += steps
+            res.sample_calls += 1
+        # Memory.
+        res.runner_rss_mib = on_runner(algo, runner_peak_rss_mib)
+        res.driver_rss_mib = peak_rss_mib()
+        res.replay_episodes = len(algo.replay)
+        res.replay_mib = replay_nbytes(algo.replay) / 2**20
+    finally:
+        algo.stop()
+    report_method(res, log)
+    return res
+
+
+# ---------------------------------------------------------------------- output
+def verdict(ok: bool) -> str:
+    return "MET" if ok else "NOT MET"
+
+
+def fmt_ms(parts: dict[str, float]) -> str:
+    return " + ".join(f"{k} {v:.0f}" for k, v in parts.items())
+
+
+def report_method(r: Result, log: Callable) -> None:
+    m = r.method
+    log(
+        f"end-to-end {m}: {r.rate:,.0f} env steps/s ({r.steps:,} env steps in {r.wall_s:.1f} s of algo.train(), "
+        f"{r.iters} iterations, {r.updates} learner updates in the window "
+        f"[result num_updates: {r.result_updates}], {r.target_updates} target copies)"
+    )
+    inside = r.sample_steps / max(r.sample_inside_s, 1e-9)
+    log(
+        f"sampling-only {m}: {r.sample_rate:,.0f} env steps/s ({r.sample_steps:,} env steps in "
+        f"{r.sample_wall_s:.1f} s, {r.sample_calls} x runner.sample(num_episodes={SAMPLE_EPISODES}); "
+        f"{inside:,.0f} env steps/s inside the runner)"
+    )
+    log(f"ratio end-to-end / sampling-only {m}: {r.ratio:.2f}")
+    total = 1e3 * r.wall_s / max(r.iters, 1)
+    log(f"per iteration {m} ({r.steps_per_iter:.0f} env steps), mean ms over the window:")
+    log(f"  driver (algo.train()) {total:.0f} = {fmt_ms(r.driver_ms)}")
+    log(f"  env runner busy {r.runner_busy_ms:.0f} = {fmt_ms(r.runner_ms)}; idle {total - r.runner_busy_ms:.0f}")
+    log(
+        f"  driver work without waits {r.driver_busy_ms:.0f}; with perfect overlap at best "
+        f"~{r.bound_rate:,.0f} env steps/s (estimate: steps / max(driver work, runner work))"
+    )
+    keys = ("training_iteration", "env_runner_sampling_timer", "learner_update_timer", "synch_weights")
+    keys += ("synch_env_connectors",)
+    timers = ", ".join(f"{k} {1e3 * r.timers[k]:.0f}" for k in keys if k in r.timers)
+    log(f"  result['timers'] (RLlib EMAs, first calls weigh most), ms: {timers}")
+    log(
+        f"memory {m}: driver peak RSS {r.driver_rss_mib:,.0f} MiB, env runner peak RSS {r.runner_rss_mib:,.0f} MiB, "
+        f"total {r.driver_rss_mib + r.runner_rss_mib:,.0f} MiB"
+    )
+    log(f"  env runner peak RSS after the end-to-end window (before sampling-only): {r.runner_rss_e2e_mib:,.0f} MiB")
+    full = r.replay_mib / max(r.replay_episodes, 1) * r.replay_capacity
+    log(
+        f"  replay {r.replay_episodes} episodes = {r.replay_mib:.1f} MiB (~{full:,.0f} MiB at capacity "
+        f"{r.replay_capacity}); the driver's peak is process-lifetime (includes earlier methods)"
+    )
+
+
+def overhead_pct(base_rate: float, rate: float) -> float:
+    """Extra wall time per env step of ``rate`` over ``base_rate``, in %."""
+    return 100.0 * (base_rate / rate - 1.0) if rate > 0 else float("inf")
+
+
+def report_summary(results: Sequence[Result], log: Callable) -> None:
+    log("")
+    log(f"{'method':<18}{'end-to-end':>12}{'sampling-only':>15}{'ratio':>7}{'updates':>9}{'peak RSS MiB':>14}")
+    for r in results:
+        rss = f"{r.driver_rss_mib + r.runner_rss_mib:,.0f}"
+        log(f"{r.method:<18}{r.rate:>12,.0f}{r.sample_rate:>15,.0f}{r.ratio:>7.2f}{r.updates:>9}{rss:>14}")
+    by_name = {r.method: r for r in results}
+    for r in results:
+        base = by_name.get(r.baseline or "")
+        if base is not None:
+            log(
+                f"overhead {r.method} vs {base.method} (wall time per env step): "
+                f"{overhead_pct(base.rate, r.rate):+.1f}% end-to-end, "
+                f"{overhead_pct(base.sample_rate, r.sample_rate):+.1f}% sampling-only"
+            )
+    for r in results:
+        log(
+            f"target >= {TARGET:,.0f} env steps/s end-to-end (paper GPU rig: {PAPER_RATE:,.0f}), "
+            f"stretch {STRETCH:,.0f}: "
+            f"{r.method} {verdict(r.rate >= TARGET)}; stretch {verdict(r.rate >= STRETCH)}"
+        )
+
+
+def header(log: Callable, seconds: float, warmup_iters: int) -> None:
+    def version(pkg: str) -> str:
+        try:
+            return metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            return "?"
+
+    load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
+    log(
+        f"bench_train: MPEv2 {ENV} in_domain, seed {SEED}, ray.init(num_cpus={NUM_CPUS}), window {seconds:g} s "
+        f"per method, warm-up >= {warmup_iters} iterations"
+    )
+    log(
+        f"python {platform.python_version()}, ray {version('ray')}, torch {version('torch')}, "
+        f"numpy {version('numpy')}, "
+        f"{os.cpu_count()} CPUs, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}, load average {load}"
+    )
+
+
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    from rllib_ff.configs import METHODS
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument(
+        "--seconds", type=float, default=None, help=f"measured window per method (default {DEFAULT_SECONDS:g})"
+    )
+    p.add_argument("--warmup-iters", type=int, default=5, help="algo.train() calls before the window (at least)")
+    p.add_argument(
+        "--methods", nargs="+", default=[m for m, _ in METHOD_ROWS], choices=list(METHODS), help="methods to run"
+    )
+    p.add_argument("--quick", action="store_true", help=f"tiny run: {QUICK_SECONDS:g} s windows")
+    args = p.parse_args(argv)
+    if args.seconds is None:
+        args.seconds = QUICK_SECONDS if args.quick else DEFAULT_SECONDS
+    if args.seconds <= 0 or args.warmup_iters < 0:
+        p.error("--seconds must be > 0 and --warmup-iters >= 0")
+    return args
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    import ray
+    from ray import cloudpickle
+
+    # Functions of this module run on the env runner: ship them by value (the module may not be
+    # importable there, e.g. when loaded from a file by a test).
+    module = sys.modules.get(__name__)
+    if module is not None and __name__ != "__main__":
+        cloudpickle.register_pickle_by_value(module)
+
+    def log(line: str) -> None:
+        print(line, flush=True)
+
+    header(log, args.seconds, args.warmup_iters)
+    baselines = dict(METHOD_ROWS)
+    started = not ray.is_initialized()
+    if started:
+        ray.init(num_cpus=NUM_CPUS, include_dashboard=False)
+    results = []
+    try:
+        for method in dict.fromkeys(args.methods):
+            log(f"== {method} ==")
+            results.append(
+                bench_method(
+                    method, baselines.get(method), seconds=args.seconds, warmup_iters=args.warmup_iters, log=log
+                )
+            )
+    finally:
+        if started:
+            ray.shutdown()
+    report_summary(results, log)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

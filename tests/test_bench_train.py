@@ -1,0 +1,57 @@
+"""End-to-end smoke test of ``scripts/bench_train.py``: a 3 s window of QMIX-MLP on MPEv2 Spread.
+
+Slow (ray start, one algorithm build, a short warm-up and two 3 s windows: well under 60 s on
+2 idle CPUs).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import re
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # before ray starts its worker processes
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "bench_train.py"
+
+
+def load_bench_train() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("_script_bench_train", SCRIPT)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look the module up while the class is built
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.slow
+def test_bench_train_prints_throughput_sampling_and_memory(capsys: pytest.CaptureFixture[str]) -> None:
+    bench = load_bench_train()
+    assert bench.main(["--seconds", "3", "--warmup-iters", "2", "--methods", "qmix_mlp"]) == 0
+    out = capsys.readouterr().out
+    num = r"[\d,]+"
+    m = re.search(
+        rf"^end-to-end qmix_mlp: ({num}) env steps/s \(({num}) env steps in [\d.]+ s of algo\.train\(\), "
+        rf"(\d+) iterations, (\d+) learner updates in the window",
+        out,
+        re.M,
+    )
+    assert m, out
+    assert int(m.group(2).replace(",", "")) > 0
+    assert int(m.group(4)) >= 1, "no learner update in the measured window"
+    assert re.search(rf"^sampling-only qmix_mlp: {num} env steps/s ", out, re.M), out
+    assert re.search(r"^ratio end-to-end / sampling-only qmix_mlp: \d+\.\d\d$", out, re.M), out
+    assert re.search(
+        rf"^memory qmix_mlp: driver peak RSS {num} MiB, env runner peak RSS {num} MiB, total {num} MiB$", out, re.M
+    ), out
+    assert re.search(
+        r"^target >= 600 env steps/s end-to-end \(paper GPU rig: 646\), stretch 1,500: "
+        r"qmix_mlp (MET|NOT MET); stretch (MET|NOT MET)$",
+        out,
+        re.M,
+    ), out
