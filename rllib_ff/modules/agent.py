@@ -56,7 +56,6 @@ modules and from ``get_state(inference_only=True)`` (``InferenceOnlyAPI``).
 from __future__ import annotations
 
 import math
-
 from collections.abc import Mapping, Sequence
 from typing import Any
 
