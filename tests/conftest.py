@@ -29,6 +29,19 @@ def random_episode(env, rng: np.random.Generator, seed: int | None = None):
         yield out
 
 
+@pytest.fixture(scope="module")
+def ray_session():
+    """A local 2-CPU ray for one test module (left alone if one is already running)."""
+    import ray
+
+    started = not ray.is_initialized()
+    if started:
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    if started:
+        ray.shutdown()
+
+
 @pytest.fixture(params=PAIRS, ids=pair_id)
 def pair(request) -> tuple[str, str]:
     return request.param

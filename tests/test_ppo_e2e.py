@@ -19,7 +19,6 @@ import pytest
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # before ray starts its worker processes
 
 import mpev2
-import ray
 from mpev2.rllib_env import ENV_ID
 from ray.rllib.env.multi_agent_episode import MultiAgentEpisode
 from ray.rllib.utils.metrics import ENV_RUNNER_RESULTS, NUM_AGENT_STEPS_SAMPLED
@@ -43,14 +42,6 @@ EVAL_EPISODES = 2
 EVAL_ENV_CONFIG = {"env": ENV, "domain": DOMAIN, "evaluation": True, "seed": SEED}
 
 
-@pytest.fixture(scope="module")
-def ray_session() -> Iterator[None]:
-    started = not ray.is_initialized()
-    if started:
-        ray.init(num_cpus=NUM_CPUS, include_dashboard=False)
-    yield
-    if started:
-        ray.shutdown()
 
 
 @pytest.fixture(scope="module")

@@ -208,15 +208,6 @@ def test_dict_without_state_breaks_contract() -> None:
 
 
 # ---------------------------------------------------------------------------- target update interval
-@pytest.fixture(scope="module")
-def ray_session():
-    started = not ray.is_initialized()
-    if started:
-        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    yield
-    if started:
-        ray.shutdown()
-    register_rllib_envs()  # test-side workaround of the bug shown by test_env_ids_survive_ray_shutdown
 
 
 def _snapshot(learner) -> dict[str, dict[str, np.ndarray]]:

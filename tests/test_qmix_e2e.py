@@ -21,7 +21,6 @@ import json
 import math
 import os
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +30,6 @@ import pytest
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # before ray starts its worker processes
 
 import mpev2
-import ray
 import torch
 from ray.rllib.algorithms.algorithm import Algorithm
 from ray.rllib.utils.metrics import ENV_RUNNER_RESULTS, EVALUATION_RESULTS, NUM_ENV_STEPS_SAMPLED_LIFETIME
@@ -79,14 +77,6 @@ SPREAD_OVERRIDES = {
 }
 
 
-@pytest.fixture(scope="module")
-def ray_session() -> Iterator[None]:
-    started = not ray.is_initialized()
-    if started:
-        ray.init(num_cpus=NUM_CPUS, include_dashboard=False)
-    yield
-    if started:
-        ray.shutdown()
 
 
 def eval_returns(algo: Any, **kwargs: Any) -> list[float]:
