@@ -74,7 +74,7 @@ class EvalResult:
 
 def agent_module_path(checkpoint: str | os.PathLike) -> Path:
     """Where an algorithm checkpoint keeps the agent RLModule."""
-    path = Path(checkpoint) / COMPONENT_LEARNER_GROUP / COMPONENT_LEARNER / COMPONENT_RL_MODULE / AGENT_MODULE
+    path = Path(checkpoint).resolve() / COMPONENT_LEARNER_GROUP / COMPONENT_LEARNER / COMPONENT_RL_MODULE / AGENT_MODULE
     if not path.is_dir():
         raise FileNotFoundError(f"No agent module under {str(path)!r}: is {str(checkpoint)!r} an rllib_ff checkpoint?")
     return path

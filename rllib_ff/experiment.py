@@ -84,6 +84,7 @@ def atomic_write_text(path: Path, text: str) -> None:
 
 def save_checkpoint(algo: Any, path: Path) -> Path:
     """``algo.save_to_path`` into a temp dir, then swap it in: a crash never leaves half a checkpoint."""
+    path = Path(path).resolve()  # RLlib's save_to_path takes URIs: a relative path has no scheme
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}."))
     try:

@@ -42,8 +42,6 @@ EVAL_EPISODES = 2
 EVAL_ENV_CONFIG = {"env": ENV, "domain": DOMAIN, "evaluation": True, "seed": SEED}
 
 
-
-
 @pytest.fixture(scope="module")
 def trained(ray_session: None) -> Iterator[tuple[Any, list[dict[str, Any]]]]:
     config = ppo.build_ppo_config(

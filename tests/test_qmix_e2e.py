@@ -39,7 +39,7 @@ from rllib_ff import QMIX, QMIXConfig
 from rllib_ff.contract import inspect_env
 from rllib_ff.examples import TwoStepGame
 from rllib_ff.examples.coop_env import OPTIMAL_RETURN, PAYOFF_2B, REWARD_2A
-from rllib_ff.experiment import build_config
+from rllib_ff.experiment import build_config, save_checkpoint
 from rllib_ff.qmix.constants import AGENT_MODULE, EPSILON, NUM_TARGET_UPDATES
 from rllib_ff.qmix.qmix import TEAM_RETURNS, piecewise_linear
 
@@ -75,8 +75,6 @@ SPREAD_OVERRIDES = {
     "train_batch_size": 2,
     "target_network_update_freq": 2,  # episodes: a target update in every iteration
 }
-
-
 
 
 def eval_returns(algo: Any, **kwargs: Any) -> list[float]:
@@ -194,6 +192,15 @@ def spread_run(ray_session: None, tmp_path_factory: pytest.TempPathFactory) -> d
             "learner_weights": algo._on_learners(lambda learner: agent_weights(learner.module[AGENT_MODULE]))[0],
         }
         algo.save_to_path(str(path))
+        # The scripts pass relative output dirs: save_checkpoint must accept them.
+        rel_root = tmp_path_factory.mktemp("relative")
+        cwd = os.getcwd()
+        os.chdir(rel_root)
+        try:
+            save_checkpoint(algo, Path("out") / "checkpoint")
+        finally:
+            os.chdir(cwd)
+        run["relative_path"] = rel_root / "out" / "checkpoint"
         return run
     finally:
         algo.stop()
@@ -258,6 +265,13 @@ def test_agent_module_alone_evaluates_like_the_algorithm(spread_run: dict[str, A
     res = rllib_ff.evaluate(spread_run["path"], SPREAD, "in_domain", episodes=EVAL_EPISODES, seed=EVAL_SEED)
     assert res.returns == spread_run["returns"]
     assert (res.env, res.domain, res.seed) == (SPREAD, "in_domain", EVAL_SEED)
+
+
+@pytest.mark.slow
+def test_relative_checkpoint_path_saves_and_evaluates(spread_run: dict[str, Any], monkeypatch) -> None:
+    monkeypatch.chdir(spread_run["relative_path"].parents[1])
+    res = rllib_ff.evaluate(Path("out") / "checkpoint", SPREAD, "in_domain", episodes=EVAL_EPISODES, seed=EVAL_SEED)
+    assert res.returns == spread_run["returns"]
 
 
 # ---------------------------------------------------------------------- (c) resume training
