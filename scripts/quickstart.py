@@ -2,8 +2,10 @@
 
     python scripts/quickstart.py [--steps 40000] [--seed 0] [--out runs/quickstart]
 
-Trains each method in ``--methods`` on MPEv2 Spread in-domain for ``--steps`` env steps (the
-epsilon schedule is shortened to the budget), evaluates every final checkpoint greedily on
+Trains each method in ``--methods`` on MPEv2 Spread in-domain for ``--steps`` env steps with
+the settings of a short budget (epsilon annealed over the first half, 8 updates per 8 sampled
+episodes, target copies every 16 episodes, lr 5e-4; the paper's values are tuned for 3M steps),
+evaluates every final checkpoint greedily on
 in-domain, OOD1 and OOD2 (15 episodes, evaluation seeds distinct from training), prints a
 table of team returns (mean +- std), writes ``results.json`` and a GIF of the first method's
 team on OOD2.
@@ -27,13 +29,15 @@ from rllib_ff.evaluation import evaluate
 from rllib_ff.experiment import CHECKPOINT_DIR, atomic_write_text, build_config, run
 
 EVAL_SEED = 10_000
+#: Overrides for budgets of a few hundred thousand env steps (see the module docstring).
+SHORT_BUDGET = {"num_updates_per_iteration": 8, "target_network_update_freq": 16, "lr": 5e-4}
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="spread", choices=mpev2.ENVS)
     p.add_argument("--methods", default="qmix_mlp", help=f"comma-separated, from {list(METHODS)}")
-    p.add_argument("--steps", type=int, default=40_000)
+    p.add_argument("--steps", type=int, default=150_000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--episodes", type=int, default=15)
     p.add_argument("--out", default="runs/quickstart")
@@ -55,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
                 args.env,
                 method,
                 seed=args.seed,
-                overrides={"epsilon": [[0, 1.0], [anneal, 0.05]], "num_updates_per_iteration": 2},
+                overrides={**SHORT_BUDGET, "epsilon": [[0, 1.0], [anneal, 0.05]]},
             )
             algo, _ = run(config, total_env_steps=args.steps, test_interval=args.steps, out_dir=out / method)
             algo.stop()

@@ -1,0 +1,30 @@
+"""The README's main job on a tiny budget: train, evaluate OOD1/OOD2, print the table, write a GIF."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+from PIL import Image
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "quickstart.py"
+
+
+@pytest.mark.slow
+def test_quickstart_tiny_budget(tmp_path, capsys):
+    spec = importlib.util.spec_from_file_location("quickstart", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "qs"
+    assert mod.main(["--steps", "800", "--episodes", "2", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "in_domain" in printed and "ood1" in printed and "ood2" in printed and "qmix_mlp" in printed
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["qmix_mlp"]) == {"in_domain", "ood1", "ood2"}
+    assert all(len(r["team_returns"]) == 2 for r in results["qmix_mlp"].values())
+    with Image.open(out / "spread_qmix_mlp_ood2.gif") as im:
+        assert im.n_frames == 101
+    with pytest.raises(SystemExit):
+        mod.main(["--methods", "nope"])
