@@ -23,11 +23,22 @@ BUDGET_KEYS = ("total_env_steps", "test_interval", "test_episodes")
 #: Keys that go to ``.env_runners()`` rather than ``.training()``.
 RUNNER_KEYS = ("num_envs_per_env_runner",)
 
-#: Method name -> QMIXConfig ``training()`` overrides.
+#: Key of a method's ``QMIXConfig.flicker_fusion()`` arguments.
+FLICKER_FUSION = "flicker_fusion"
+
+#: Method name -> QMIXConfig ``training()`` overrides (``flicker_fusion``: ``.flicker_fusion()``).
 METHODS: Mapping[str, Mapping[str, Any]] = MappingProxyType(
     {
         "qmix_mlp": MappingProxyType({"backbone": "mlp"}),
         "qmix_attention": MappingProxyType({"backbone": "attention"}),
+        "ff_mlp": MappingProxyType({"backbone": "mlp", FLICKER_FUSION: {"enabled": True, "mode": "domain_aware"}}),
+        "ff_attention": MappingProxyType(
+            {"backbone": "attention", FLICKER_FUSION: {"enabled": True, "mode": "domain_aware"}}
+        ),
+        "ff_mlp_noda": MappingProxyType({"backbone": "mlp", FLICKER_FUSION: {"enabled": True, "mode": "uniform"}}),
+        "ff_attention_noda": MappingProxyType(
+            {"backbone": "attention", FLICKER_FUSION: {"enabled": True, "mode": "uniform"}}
+        ),
     }
 )
 

@@ -49,6 +49,7 @@ class EvalResult:
     domain: str
     seed: int
     returns: list[float] = field(default_factory=list)
+    n_params: int | None = None
 
     @property
     def mean(self) -> float:
@@ -69,6 +70,7 @@ class EvalResult:
             "team_return_min": float(np.min(self.returns)),
             "team_return_max": float(np.max(self.returns)),
             "team_returns": list(self.returns),
+            "n_params": self.n_params,
         }
 
 
@@ -87,17 +89,48 @@ def load_agent_module(checkpoint: str | os.PathLike) -> RLModule:
     return module
 
 
-def checkpoint_env(checkpoint: str | os.PathLike) -> tuple[Any, dict[str, Any]] | None:
-    """``(env, env_config)`` of the config an algorithm checkpoint was built with; None if unreadable."""
+def checkpoint_config(checkpoint: str | os.PathLike) -> Mapping[str, Any] | None:
+    """The config (as a dict) an algorithm checkpoint was built with; None if unreadable."""
     path = Path(checkpoint) / Checkpointable.CLASS_AND_CTOR_ARGS_FILE_NAME
     try:
         with open(path, "rb") as f:
             config = pickle.load(f)["ctor_args_and_kwargs"][0][0]
     except (OSError, pickle.UnpicklingError, EOFError, KeyError, IndexError, TypeError, AttributeError, ImportError):
         return None
-    if not isinstance(config, Mapping):
+    return config if isinstance(config, Mapping) else None
+
+
+def checkpoint_env(checkpoint: str | os.PathLike) -> tuple[Any, dict[str, Any]] | None:
+    """``(env, env_config)`` of the config an algorithm checkpoint was built with; None if unreadable."""
+    config = checkpoint_config(checkpoint)
+    if config is None:
         return None
     return config.get("env"), dict(config.get("env_config") or {})
+
+
+def flicker_fusion_transform(checkpoint: str | os.PathLike, module: RLModule, env: str) -> ObsTransform | None:
+    """FlickerFusion's evaluation dropout if the checkpoint was trained with it, else None."""
+    import mpev2
+
+    from rllib_ff.connectors import entity_dropout_obs_transform
+    from rllib_ff.contract import resolve_n_train
+
+    ff = (checkpoint_config(checkpoint) or {}).get("flicker_fusion_config") or {}
+    if not ff.get("enabled"):
+        return None
+    caps = list(module.model_config["type_caps"])
+    if ff.get("n_train") is None:
+        n_train = module.model_config.get("n_train") or resolve_n_train(
+            mpev2.n_train(env), caps, mpev2.ENTITY_TYPES[env]
+        )
+    else:
+        n_train = resolve_n_train(ff["n_train"], caps, mpev2.ENTITY_TYPES[env])
+    return entity_dropout_obs_transform(caps, list(n_train), ff.get("mode", "domain_aware"), explore=False)
+
+
+def count_parameters(module: RLModule) -> int:
+    """Parameters of the agent network (target copies excluded)."""
+    return sum(p.numel() for name, p in module.named_parameters() if not name.startswith("_target"))
 
 
 def evaluation_env_config(checkpoint: str | os.PathLike, env: str, domain: str) -> dict[str, Any]:
@@ -193,17 +226,23 @@ def evaluate(
     *,
     obs_transform: ObsTransform | None = None,
 ) -> EvalResult:
-    """Evaluate a checkpoint's agent module on MPEv2 ``env`` in ``domain`` (see module docstring)."""
+    """Evaluate a checkpoint's agent module on MPEv2 ``env`` in ``domain`` (see module docstring).
+
+    A checkpoint trained with FlickerFusion is evaluated with its domain-aware (or uniform)
+    dropout unless ``obs_transform`` is given; no parameters are added in any domain.
+    """
     import mpev2
 
     module = load_agent_module(checkpoint)
     env_config = evaluation_env_config(checkpoint, env, domain)
+    if obs_transform is None:
+        obs_transform = flicker_fusion_transform(checkpoint, module, env)
 
     def factory() -> Any:
         return mpev2.MPEv2Env(env_config)
 
     returns = run_episodes(module, factory, episodes=episodes, seed=seed, obs_transform=obs_transform)
-    return EvalResult(env, domain, seed, returns)
+    return EvalResult(env, domain, seed, returns, n_params=count_parameters(module))
 
 
 def render_episode(
@@ -222,6 +261,8 @@ def render_episode(
 
     module = load_agent_module(checkpoint)
     env_config = {**evaluation_env_config(checkpoint, env, domain), "render_mode": "rgb_array"}
+    if obs_transform is None:
+        obs_transform = flicker_fusion_transform(checkpoint, module, env)
     frames: list[np.ndarray] = []
     run_episodes(
         module, lambda: mpev2.MPEv2Env(env_config), episodes=1, seed=seed, obs_transform=obs_transform, frames=frames

@@ -20,7 +20,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from rllib_ff.configs import RUNNER_KEYS, load_defaults, training_overrides
+from rllib_ff.configs import FLICKER_FUSION, RUNNER_KEYS, load_defaults, training_overrides
 from rllib_ff.qmix.constants import EPSILON, TEAM_RETURN_MEAN, TEAM_RETURN_STD
 from rllib_ff.qmix.qmix import QMIXConfig
 
@@ -50,12 +50,14 @@ def build_config(
 
     values = {**training_overrides(env, method), **(overrides or {})}
     runner = {k: values.pop(k) for k in RUNNER_KEYS if k in values}
+    ff = dict(values.pop(FLICKER_FUSION, {}))
     test_episodes = load_defaults(env)["budget"].get("test_episodes", 15)
     return (
         QMIXConfig()
         .environment(f"mpev2/{env}", env_config={"domain": "in_domain"})
         .env_runners(num_env_runners=num_env_runners, **runner)
         .training(**values)
+        .flicker_fusion(**ff)
         .evaluation(evaluation_duration=test_episodes)
         .debugging(seed=seed)
     )

@@ -75,6 +75,8 @@ QUICK_SECONDS = 10.0
 METHOD_ROWS: tuple[tuple[str, str | None], ...] = (
     ("qmix_mlp", None),
     ("qmix_attention", None),
+    ("ff_mlp", "qmix_mlp"),  # FlickerFusion's overhead is printed against its backbone
+    ("ff_attention", "qmix_attention"),
 )
 
 # Driver-side phases of one iteration, timed around the algorithm's own calls. With overlapped

@@ -28,7 +28,7 @@ import mpev2
 from rllib_ff.evaluation import EvalResult, agent_module_path, evaluate
 from rllib_ff.experiment import atomic_write_text
 
-HEADER = ("domain", "team return mean +- std", "min", "max", "episodes")
+HEADER = ("domain", "team return mean +- std", "min", "max", "episodes", "parameters")
 
 
 def parse_domains(value: str) -> list[str]:
@@ -62,6 +62,7 @@ def format_table(results: list[EvalResult]) -> str:
             f"{min(r.returns):.2f}",
             f"{max(r.returns):.2f}",
             str(len(r.returns)),
+            str(r.n_params),
         )
         for r in results
     ]

@@ -23,7 +23,7 @@ from mpev2 import register_rllib_envs
 from ray.tune.registry import ENV_CREATOR, _global_registry
 
 import rllib_ff.configs as configs
-from rllib_ff.configs import BUDGET_KEYS, DEFAULTS_DIR, METHODS, SECTIONS, load_defaults
+from rllib_ff.configs import BUDGET_KEYS, DEFAULTS_DIR, FLICKER_FUSION, METHODS, SECTIONS, load_defaults
 from rllib_ff.experiment import RUNNER_KEYS, build_config
 from rllib_ff.qmix.qmix import QMIXConfig
 
@@ -92,8 +92,12 @@ def test_build_config_validates(env: str, method: str) -> None:
     cfg.validate()
     d = load_defaults(env)
     expected = {**d["common"], **d[METHODS[method]["backbone"]], **METHODS[method]}
+    ff = expected.pop(FLICKER_FUSION, None)
     for key, value in expected.items():
         assert getattr(cfg, key) == value, key
+    assert cfg.flicker_fusion_config["enabled"] is bool(ff)
+    if ff:
+        assert {k: cfg.flicker_fusion_config[k] for k in ff} == ff
     assert cfg.env == f"mpev2/{env}"
     assert cfg.evaluation_duration == d["budget"]["test_episodes"]
     assert set(RUNNER_KEYS) <= set(d["common"])

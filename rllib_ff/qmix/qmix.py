@@ -46,7 +46,7 @@ from ray.rllib.utils.metrics import (
     TIMERS,
 )
 
-from rllib_ff.contract import EnvInfo, check_spaces, inspect_env
+from rllib_ff.contract import EnvInfo, check_spaces, inspect_env, resolve_n_train
 from rllib_ff.modules import MixerModule, QMIXAgentModule
 from rllib_ff.qmix.constants import (
     AGENT_MODULE,
@@ -64,6 +64,8 @@ from rllib_ff.qmix.episodes import episode_to_arrays, team_return
 from rllib_ff.qmix.replay import EpisodeReplayBuffer
 
 MPEV2_PREFIX = "mpev2/"
+#: FlickerFusion modes: the paper's domain-aware dropout and its "without DA" ablation.
+FF_MODES = ("domain_aware", "uniform")
 _UNSET = object()
 #: Evaluation seeds start here (plus the training seed): never the training episodes' seeds.
 EVAL_SEED_OFFSET = 10_000
@@ -119,6 +121,8 @@ class QMIXConfig(AlgorithmConfig):
         self.hypernet_embed_dim = 128
         self.hypernet_activation = "abs"
         self.n_train: Mapping[str, int] | Sequence[int] | None = None
+        # FlickerFusion (entity dropout in front of the agent network); see flicker_fusion().
+        self.flicker_fusion_config: dict[str, Any] = {"enabled": False, "mode": FF_MODES[0], "n_train": None}
         # Checkpoints: like RLlib's DQN, the replay is not stored unless asked (it is large).
         self.store_buffer_in_checkpoints = False
         # Evaluation: greedy, in the env's evaluation entry window.
@@ -162,6 +166,55 @@ class QMIXConfig(AlgorithmConfig):
                 setattr(self, name, dict(value) if name == "replay_buffer_config" else value)
         return self
 
+    def flicker_fusion(
+        self,
+        *,
+        enabled: bool | None = NotProvided,
+        mode: str | None = NotProvided,
+        n_train: Mapping[str, int] | Sequence[int] | None = NotProvided,
+    ) -> QMIXConfig:
+        """FlickerFusion: an ``EntityDropout`` connector in front of the agent network.
+
+        Args:
+            enabled: turn it on (default off: plain QMIX).
+            mode: ``"domain_aware"`` (the paper's method) or ``"uniform"`` (its "without DA"
+                ablation).
+            n_train: in-domain maximum per entity type; default: the env's (``mpev2.n_train``).
+        """
+        for name, value in (("enabled", enabled), ("mode", mode), ("n_train", n_train)):
+            if value is not NotProvided:
+                self.flicker_fusion_config[name] = value
+        return self
+
+    def ff_layout(self) -> tuple[tuple[int, ...], tuple[int, ...]] | None:
+        """``(type_caps, n_train)`` for EntityDropout when FlickerFusion is on, else None."""
+        ff = self.flicker_fusion_config
+        if not ff.get("enabled"):
+            return None
+        info = self.env_info()
+        n_train = (
+            info.n_train
+            if ff.get("n_train") is None
+            else resolve_n_train(ff["n_train"], info.type_caps, info.type_names)
+        )
+        return info.type_caps, n_train
+
+    @override(AlgorithmConfig)
+    def build_env_to_module_connector(self, *args: Any, **kwargs: Any) -> Any:
+        pipeline = super().build_env_to_module_connector(*args, **kwargs)
+        layout = self.ff_layout()
+        if layout is not None:
+            from rllib_ff.connectors import EntityDropout
+
+            # First in the pipeline: it rewrites the episode's latest observation, which the
+            # default pieces then batch (so replay holds exactly the dropped view).
+            pipeline.prepend(
+                EntityDropout(
+                    type_caps=layout[0], n_train=layout[1], mode=self.flicker_fusion_config["mode"], seed=self.seed
+                )
+            )
+        return pipeline
+
     # ------------------------------------------------------------------ validation
     @override(AlgorithmConfig)
     def validate(self) -> None:
@@ -183,6 +236,18 @@ class QMIXConfig(AlgorithmConfig):
                 raise ValueError(f"QMIXConfig.{field} must be {kind}, got {v!r}")
 
         choice("backbone", BACKBONES)
+        ff = self.flicker_fusion_config
+        unknown_ff = set(ff) - {"enabled", "mode", "n_train"}
+        if unknown_ff:
+            raise ValueError(
+                f"QMIXConfig.flicker_fusion: unknown key(s) {sorted(unknown_ff)}; allowed: enabled, mode, n_train"
+            )
+        if not isinstance(ff.get("enabled"), bool):
+            raise ValueError(f"QMIXConfig.flicker_fusion(enabled=...) must be a bool, got {ff.get('enabled')!r}")
+        if ff.get("mode") not in FF_MODES:
+            raise ValueError(
+                f"QMIXConfig.flicker_fusion(mode={ff.get('mode')!r}) is not allowed; allowed: {list(FF_MODES)}"
+            )
         choice("mixer", MIXERS)
         choice("hypernet_activation", HYPERNET_ACTIVATIONS)
         for field in ("hidden_dim", "n_heads", "mixing_embed_dim", "hypernet_embed_dim", "train_batch_size"):
@@ -217,6 +282,7 @@ class QMIXConfig(AlgorithmConfig):
         if self.num_learners > 0:
             raise ValueError("QMIXConfig.num_learners must be 0 (one local learner) in this version")
         self.env_info()  # checks the observation contract
+        self.ff_layout()  # checks FlickerFusion's n_train against the env
 
     def env_info(self) -> EnvInfo:
         """:class:`EnvInfo` of the configured env (built once per env / env_config / n_train)."""
@@ -456,8 +522,13 @@ class QMIX(Algorithm):
         return {EVALUATION_RESULTS: {ENV_RUNNER_RESULTS: stats}}
 
     def evaluation_obs_transform(self) -> Any:
-        """Observation transform applied at evaluation (none for plain QMIX)."""
-        return None
+        """FlickerFusion's evaluation-mode dropout when it is on, else None (plain QMIX)."""
+        layout = self.config.ff_layout()
+        if layout is None:
+            return None
+        from rllib_ff.connectors import entity_dropout_obs_transform
+
+        return entity_dropout_obs_transform(*layout, self.config.flicker_fusion_config["mode"], explore=False)
 
     # ------------------------------------------------------------------ checkpoints
     @override(Algorithm)

@@ -1,0 +1,80 @@
+"""FlickerFusion in QMIX end to end: the connector runs on the env runner and writes the dropped
+view into the replayed episodes; one checkpoint evaluates in every domain with the same
+parameters; configuration errors name the field."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import mpev2
+import numpy as np
+import pytest
+
+import rllib_ff
+from rllib_ff.configs import METHODS
+from rllib_ff.experiment import build_config
+from rllib_ff.qmix.episodes import EpisodeCols as C
+
+TINY = {
+    "hidden_dim": 16,
+    "num_envs_per_env_runner": 2,
+    "train_batch_size": 2,
+    "mixing_embed_dim": 8,
+    "hypernet_embed_dim": 16,
+    "epsilon": [[0, 1.0], [1000, 0.05]],
+}
+
+
+def test_ff_methods_registered():
+    for m in ("ff_mlp", "ff_attention", "ff_mlp_noda", "ff_attention_noda"):
+        cfg = build_config("spread", m, overrides=TINY, num_env_runners=0)
+        cfg.validate()
+        assert cfg.flicker_fusion_config["enabled"] is True
+        assert cfg.flicker_fusion_config["mode"] == ("uniform" if m.endswith("noda") else "domain_aware")
+        assert cfg.ff_layout() == ((7, 7), (4, 4))
+    assert build_config("spread", "qmix_mlp", overrides=TINY).ff_layout() is None
+    assert set(METHODS) >= {"qmix_mlp", "qmix_attention", "ff_mlp", "ff_attention", "ff_mlp_noda", "ff_attention_noda"}
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "words"),
+    [({"mode": "sometimes"}, ["mode", "domain_aware", "uniform"]), ({"enabled": "yes"}, ["enabled", "bool"])],
+)
+def test_bad_flicker_fusion_values(kwargs, words):
+    cfg = build_config("spread", "ff_mlp", overrides=TINY, num_env_runners=0).flicker_fusion(**kwargs)
+    with pytest.raises(ValueError) as err:
+        cfg.validate()
+    for w in words:
+        assert w in str(err.value)
+
+
+@pytest.mark.slow
+def test_ff_trains_and_evaluates_everywhere_with_same_parameters(ray_session, tmp_path: Path):
+    cfg = build_config("spread", "ff_mlp", seed=0, overrides=TINY, num_env_runners=1)
+    algo = cfg.build_algo()
+    try:
+        pieces = algo.env_runner_group.foreach_env_runner(
+            lambda r: [type(c).__name__ for c in r._env_to_module.connectors], local_env_runner=False
+        )[0]
+        assert pieces[0] == "EntityDropout"
+        for _ in range(2):
+            algo.train()
+        # Replayed episodes hold the dropped view: training-mode dropout hides entities that the
+        # (never dropped) mixer state shows.
+        batch = algo.replay.sample(len(algo.replay))
+        seen = batch[C.OBS_ENTITY_MASK].sum(-1)  # [B, T+1, N]
+        in_state = batch[C.STATE_MASK].sum(-1)[:, :, None]  # [B, T+1, 1]
+        present = batch[C.PRESENT]
+        assert (seen[present] <= np.broadcast_to(in_state, seen.shape)[present]).all()
+        assert (seen[present] < np.broadcast_to(in_state, seen.shape)[present]).any()
+        path = tmp_path / "ckpt"
+        algo.save_to_path(str(path))
+    finally:
+        algo.stop()
+    results = {d: rllib_ff.evaluate(path, "spread", d, episodes=2, seed=7) for d in mpev2.DOMAINS}
+    params = {r.n_params for r in results.values()}
+    assert len(params) == 1 and params.pop() > 0
+    for r in results.values():
+        assert all(np.isfinite(r.returns))
+    again = rllib_ff.evaluate(path, "spread", "ood1", episodes=2, seed=7)
+    assert again.returns == results["ood1"].returns
