@@ -33,6 +33,12 @@ DOMAIN_SEPARATOR = ","
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=DESCRIPTION)
     p.add_argument("--env", default=ppo.DEFAULT_ENV, choices=mpev2.ENVS)
+    p.add_argument(
+        "--flicker-fusion",
+        default=None,
+        choices=("domain_aware", "uniform"),
+        help="put FlickerFusion's EntityDropout in front of PPO (training-mode dropout on the runners)",
+    )
     p.add_argument("--train-domain", default=ppo.DEFAULT_TRAIN_DOMAIN, choices=mpev2.DOMAINS)
     p.add_argument(
         "--eval-domains",
@@ -64,6 +70,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             args.num_envs_per_runner,
             num_env_runners=args.num_env_runners,
             train_batch_size=args.train_batch_size,
+            flicker_fusion=args.flicker_fusion,
         )
         algo = config.build_algo()
         try:

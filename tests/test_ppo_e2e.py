@@ -119,3 +119,27 @@ def test_greedy_team_returns_finite_and_deterministic(trained: tuple[Any, list[d
     row = ppo.summarize(DOMAIN, returns)
     assert row.episodes == EVAL_EPISODES and math.isfinite(row.mean) and math.isfinite(row.std)
     assert DOMAIN in ppo.format_table([row])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["domain_aware", "uniform"])
+def test_ppo_with_entity_dropout_trains_on_ood(ray_session: None, mode: str) -> None:
+    """FlickerFusion as a plug-in in front of RLlib's own PPO (no parameters added)."""
+    config = ppo.build_ppo_config(
+        ENV,
+        DOMAIN,
+        SEED,
+        NUM_ENVS,
+        train_batch_size=TRAIN_BATCH,
+        minibatch_size=MINIBATCH,
+        num_epochs=NUM_EPOCHS,
+        flicker_fusion=mode,
+    )
+    algo = config.build_algo()
+    try:
+        pieces = [type(c).__name__ for c in algo.env_runner._env_to_module.connectors]
+        assert pieces[:2] == ["EntityDropout", "FlattenEntityObs"]
+        results = ppo.train(algo, ITERATIONS)
+        assert [ppo.env_steps_sampled(r) > 0 for r in results] == [True] * ITERATIONS
+    finally:
+        algo.stop()

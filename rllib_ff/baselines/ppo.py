@@ -35,6 +35,7 @@ RLModule does not. No RLlib evaluation env runner is involved, so RLlib's
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -157,6 +158,20 @@ def make_flatten_connector(env: Any = None, spaces: Any = None, device: Any = No
     return FlattenEntityObs()
 
 
+def make_ff_flatten_connector(
+    env: Any = None, spaces: Any = None, device: Any = None, *, env_name: str, mode: str, seed: int | None
+) -> list[Any]:
+    """EntityDropout (N_train and slot layout of MPEv2 ``env_name``) then :class:`FlattenEntityObs`."""
+    from mpev2.domains import ENTITY_TYPES, default_capacity, n_train
+
+    from rllib_ff.connectors import EntityDropout
+
+    types = ENTITY_TYPES[env_name]
+    caps, ntr = default_capacity(env_name), n_train(env_name)
+    dropout = EntityDropout(type_caps=[caps[t] for t in types], n_train=[ntr[t] for t in types], mode=mode, seed=seed)
+    return [dropout, FlattenEntityObs()]
+
+
 def map_to_shared(agent_id: Any, episode: Any = None, **kwargs: Any) -> str:
     """``policy_mapping_fn``: every agent, present at reset or entering later, -> the shared module."""
     return SHARED_MODULE_ID
@@ -175,23 +190,29 @@ def build_ppo_config(
     num_epochs: int = DEFAULT_NUM_EPOCHS,
     lr: float = DEFAULT_LR,
     hiddens: Sequence[int] = DEFAULT_HIDDENS,
+    flicker_fusion: str | None = None,
 ) -> PPOConfig:
     """PPOConfig for ``"mpev2/<env>"`` in ``domain``: one shared module over :class:`FlattenEntityObs`.
 
     Registers the ``"mpev2/<env>"`` ids (explicitly: importing :mod:`rllib_ff` does too, but a
     stale editable install can import it as a namespace package, skipping that). ``seed`` seeds RLlib
     (torch, env runners' first resets) and the env config. ``num_env_runners=0`` samples in the
-    driver process.
+    driver process. ``flicker_fusion`` (``"domain_aware"`` | ``"uniform"``) puts FlickerFusion's
+    :class:`rllib_ff.connectors.EntityDropout` in front of the flattening piece: the paper's
+    "universal plug-in", with no parameters added.
     """
     check_env(env)
     mpev2.register_rllib_envs()
+    connector = make_flatten_connector
+    if flicker_fusion is not None:
+        connector = functools.partial(make_ff_flatten_connector, env_name=env, mode=flicker_fusion, seed=seed)
     return (
         PPOConfig()
         .environment(ENV_ID.format(env), env_config={_CFG_DOMAIN: domain, _CFG_SEED: seed})
         .env_runners(
             num_env_runners=num_env_runners,
             num_envs_per_env_runner=num_envs_per_runner,
-            env_to_module_connector=make_flatten_connector,
+            env_to_module_connector=connector,
         )
         .multi_agent(policies={SHARED_MODULE_ID}, policy_mapping_fn=map_to_shared)
         .rl_module(
