@@ -42,17 +42,15 @@ EVAL_EPISODES = 2
 EVAL_ENV_CONFIG = {"env": ENV, "domain": DOMAIN, "evaluation": True, "seed": SEED}
 
 
+def small_config(**kwargs: Any) -> Any:
+    """The tests' PPO config: tag ood1, two envs, one episode per env and iteration."""
+    sizes = {"train_batch_size": TRAIN_BATCH, "minibatch_size": MINIBATCH, "num_epochs": NUM_EPOCHS}
+    return ppo.build_ppo_config(ENV, DOMAIN, SEED, NUM_ENVS, **sizes, **kwargs)
+
+
 @pytest.fixture(scope="module")
 def trained(ray_session: None) -> Iterator[tuple[Any, list[dict[str, Any]]]]:
-    config = ppo.build_ppo_config(
-        ENV,
-        DOMAIN,
-        SEED,
-        NUM_ENVS,
-        train_batch_size=TRAIN_BATCH,
-        minibatch_size=MINIBATCH,
-        num_epochs=NUM_EPOCHS,
-    )
+    config = small_config()
     assert config.env == ENV_ID.format(ENV)
     algo = config.build_algo()
     try:
@@ -125,16 +123,7 @@ def test_greedy_team_returns_finite_and_deterministic(trained: tuple[Any, list[d
 @pytest.mark.parametrize("mode", ["domain_aware", "uniform"])
 def test_ppo_with_entity_dropout_trains_on_ood(ray_session: None, mode: str) -> None:
     """FlickerFusion as a plug-in in front of RLlib's own PPO (no parameters added)."""
-    config = ppo.build_ppo_config(
-        ENV,
-        DOMAIN,
-        SEED,
-        NUM_ENVS,
-        train_batch_size=TRAIN_BATCH,
-        minibatch_size=MINIBATCH,
-        num_epochs=NUM_EPOCHS,
-        flicker_fusion=mode,
-    )
+    config = small_config(flicker_fusion=mode)
     algo = config.build_algo()
     try:
         pieces = [type(c).__name__ for c in algo.env_runner._env_to_module.connectors]
