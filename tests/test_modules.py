@@ -398,3 +398,25 @@ def test_own_query_attention_equals_multihead_attention():
     ignore[:, 0] = False
     ref, _ = enc.attn(tokens[:, :1], tokens, tokens, key_padding_mask=ignore, need_weights=False)
     torch.testing.assert_close(enc._own_query_attention(tokens[:, 0], tokens, ignore), ref[:, 0], rtol=1e-5, atol=1e-6)
+
+
+def test_attention_relative_features_feed_rows_relative_to_self() -> None:
+    """Tokens see each row plus its last k columns minus the own row's (masked rows stay zero)."""
+    from rllib_ff.modules.agent import _AttentionEncoder
+
+    torch.manual_seed(0)
+    enc = _AttentionEncoder(6, 5, 16, 4, relative=4)
+    seen = {}
+    enc.token.register_forward_pre_hook(lambda mod, args: seen.setdefault("x", args[0]))
+    ent = torch.randn(3, 14, 6)
+    mask = torch.rand(3, 14) > 0.3
+    mask[:, 0] = True
+    enc(ent, mask, torch.zeros(3, 5))
+    rows = ent * mask.unsqueeze(-1)
+    expected = torch.cat([rows, (rows[..., 2:] - rows[:, :1, 2:]) * mask.unsqueeze(-1)], dim=-1)
+    torch.testing.assert_close(seen["x"], expected)
+    small = build_agent("attention", relative_features=4)
+    big = build_agent("attention", max_entities=10, relative_features=4)
+    assert sum(p.numel() for p in small.parameters()) == sum(p.numel() for p in big.parameters())
+    with pytest.raises(ValueError, match="relative_features"):
+        build_agent("attention", relative_features=99)

@@ -15,6 +15,9 @@ outputs one Q-value per discrete action, through a GRU cell that carries the age
   since the agent's own row is row 0). Ignored by ``"attention"``.
 - ``n_heads``: int > 0, attention heads (``"attention"`` only, default 4); ``hidden_dim`` must
   be divisible by it.
+- ``relative_features``: int >= 0 (``"attention"`` only, default 0): the last ``k`` feature
+  columns of every row are also given relative to the agent's own row (MPEv2: 4, position and
+  velocity), since tokens are embedded one by one and cannot otherwise subtract.
 
 Unknown keys (e.g. RLlib's ``DefaultModelConfig`` fields merged in by an algorithm config)
 are ignored.
@@ -23,8 +26,9 @@ Networks
 --------
 - ``mlp``: ``x = concat(first n_train[l] rows of every block l (rows with entity_mask == 0
   zeroed), flattened, last_action) -> Linear(hidden) -> ReLU -> GRUCell(hidden) -> Linear(A)``.
-- ``attention``: ``token = Linear(F, hidden) -> ReLU -> Linear(hidden, hidden)`` per entity
-  row; one multi-head attention layer in which the agent's own token (row 0) queries all rows
+- ``attention``: ``token = Linear(F + k, hidden) -> ReLU -> Linear(hidden, hidden)`` per entity
+  row (the row, plus its last ``k = relative_features`` columns minus the own row's); one
+  multi-head attention layer in which the agent's own token (row 0) queries all rows
   (rows with ``entity_mask == 0`` get no weight; row 0 always counts as present); then
   ``concat(attention output, own token, last_action) -> Linear(hidden) -> ReLU -> GRUCell ->
   Linear(A)``. No parameter depends on ``E``, so one module runs with any number of entities.
@@ -126,9 +130,12 @@ class _MLPEncoder(nn.Module):
 class _AttentionEncoder(nn.Module):
     """Per-row token MLP, own token (row 0) attends over present rows, then Linear -> ReLU."""
 
-    def __init__(self, n_features: int, n_actions: int, hidden_dim: int, n_heads: int) -> None:
+    def __init__(self, n_features: int, n_actions: int, hidden_dim: int, n_heads: int, relative: int = 0) -> None:
         super().__init__()
-        self.token = nn.Sequential(nn.Linear(n_features, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim))
+        self.relative = relative
+        self.token = nn.Sequential(
+            nn.Linear(n_features + relative, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim)
+        )
         self.attn = nn.MultiheadAttention(hidden_dim, n_heads, batch_first=True)
         self.fc = nn.Linear(2 * hidden_dim + n_actions, hidden_dim)
 
@@ -136,7 +143,12 @@ class _AttentionEncoder(nn.Module):
         lead = entities.shape[:-2]
         n_rows = entities.shape[-2]
         # Zero absent rows too, so junk (even inf/nan) in padding can never leak through.
-        tokens = self.token(entities * mask.unsqueeze(-1))  # [..., E, H]
+        rows = entities * mask.unsqueeze(-1)
+        if self.relative:
+            tail = rows[..., -self.relative :]
+            rel = (tail - tail[..., :1, :]) * mask.unsqueeze(-1)
+            rows = torch.cat([rows, rel], dim=-1)
+        tokens = self.token(rows)  # [..., E, H]
         tokens = tokens.reshape(-1, n_rows, tokens.shape[-1])
         ignore = ~mask.reshape(-1, n_rows)
         # The own row always counts as present (also guards all-padding learner rows against NaN).
@@ -226,8 +238,13 @@ class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI
                     f"model_config['hidden_dim'] ({hidden_dim}) must be divisible by model_config['n_heads'] "
                     f"({n_heads})"
                 )
+            relative = cfg.get("relative_features", 0)
+            if isinstance(relative, bool) or not isinstance(relative, int) or not 0 <= relative <= n_features:
+                raise ValueError(
+                    f"model_config['relative_features'] must be an int in [0, {n_features}], got {relative!r}"
+                )
             self.n_train = None
-            encoder = _AttentionEncoder(n_features, n_actions, hidden_dim, n_heads)
+            encoder = _AttentionEncoder(n_features, n_actions, hidden_dim, n_heads, relative)
 
         #: The sub-networks: encoder (per step, batched over T), GRU cell, Q head.
         self.nets = nn.ModuleDict(

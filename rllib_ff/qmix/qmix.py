@@ -116,6 +116,7 @@ class QMIXConfig(AlgorithmConfig):
         self.backbone = "mlp"
         self.hidden_dim = 64
         self.n_heads = 4
+        self.relative_features = 0  # attention: trailing feature columns also given relative to self
         self.mixer = "qmix"
         self.mixing_embed_dim = 32
         self.hypernet_embed_dim = 128
@@ -150,6 +151,7 @@ class QMIXConfig(AlgorithmConfig):
         backbone: str | None = NotProvided,
         hidden_dim: int | None = NotProvided,
         n_heads: int | None = NotProvided,
+        relative_features: int | None = NotProvided,
         mixer: str | None = NotProvided,
         mixing_embed_dim: int | None = NotProvided,
         hypernet_embed_dim: int | None = NotProvided,
@@ -336,6 +338,7 @@ class QMIXConfig(AlgorithmConfig):
             "backbone": self.backbone,
             "hidden_dim": self.hidden_dim,
             "n_heads": self.n_heads,
+            "relative_features": self.relative_features,
             "type_caps": list(info.type_caps),
             "n_train": list(info.n_train),
         }
