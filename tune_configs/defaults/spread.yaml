@@ -24,7 +24,9 @@ mlp:
   lr: 0.0003  # RMSprop learning rate
   hidden_dim: 64  # GRU hidden size
   hypernet_activation: abs  # mixing-weight activation
+  relative_features: 0  # not used by the MLP (it reads the rows as they are)
 attention:
   lr: 0.0003  # RMSprop learning rate
   hidden_dim: 64  # token / GRU hidden size
   hypernet_activation: softmax  # mixing-weight activation (paper table)
+  relative_features: 4  # MPEv2 rows end with pos (2) and vel (2): also given relative to the agent
