@@ -19,6 +19,7 @@ import pytest
 import torch
 from mpev2 import Keys
 from mpev2.pettingzoo_env import ENTITY_COUNTS, TEAM_RETURN
+from mpev2.spaces import entity_observation_space
 from ray.rllib.algorithms.ppo import PPOConfig
 from ray.rllib.core.columns import Columns
 from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
@@ -65,16 +66,7 @@ class AlignEnv(MultiAgentEnv):
         self.leave = dict(cfg.get("leave", {}))
         self.t_max = int(cfg.get("t_max", 8))
         self.possible_agents = [agent_id(k) for k in range(N)]
-        space = gym.spaces.Dict(
-            {
-                Keys.ENTITIES: gym.spaces.Box(-np.inf, np.inf, (E, F), np.float32),
-                Keys.ENTITY_TYPE: gym.spaces.Box(0, 1, (E,), np.int8),
-                Keys.ENTITY_MASK: gym.spaces.Box(0, 1, (E,), np.int8),
-                Keys.LAST_ACTION: gym.spaces.Box(0.0, 1.0, (A,), np.float32),
-                Keys.STATE: gym.spaces.Box(-np.inf, np.inf, (E, F), np.float32),
-                Keys.STATE_MASK: gym.spaces.Box(0, 1, (E,), np.int8),
-            }
-        )
+        space = entity_observation_space(E, F, n_types=2, n_actions=A)
         self.observation_spaces = dict.fromkeys(self.possible_agents, space)
         self.action_spaces = dict.fromkeys(self.possible_agents, gym.spaces.Discrete(A))
         self.agents = []

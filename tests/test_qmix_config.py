@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 import ray
 from mpev2 import Keys, register_rllib_envs
+from mpev2.spaces import entity_observation_space
 from ray.rllib.env.multi_agent_env import MultiAgentEnv
 from ray.tune.registry import ENV_CREATOR, _global_registry
 
@@ -135,15 +136,7 @@ def test_unregistered_env_id() -> None:
 
 
 def contract_space(n_entities: int = 3, n_features: int = 2, n_actions: int = 5) -> dict[str, gym.Space]:
-    e, f = n_entities, n_features
-    return {
-        Keys.ENTITIES: gym.spaces.Box(-np.inf, np.inf, (e, f), np.float32),
-        Keys.ENTITY_TYPE: gym.spaces.Box(0, 1, (e,), np.int8),
-        Keys.ENTITY_MASK: gym.spaces.Box(0, 1, (e,), np.int8),
-        Keys.LAST_ACTION: gym.spaces.Box(0.0, 1.0, (n_actions,), np.float32),
-        Keys.STATE: gym.spaces.Box(-np.inf, np.inf, (e, f), np.float32),
-        Keys.STATE_MASK: gym.spaces.Box(0, 1, (e,), np.int8),
-    }
+    return dict(entity_observation_space(n_entities, n_features, n_types=2, n_actions=n_actions).spaces)
 
 
 class TinyEnv(MultiAgentEnv):

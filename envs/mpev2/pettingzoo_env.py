@@ -36,6 +36,7 @@ from pettingzoo import ParallelEnv
 from mpev2.core import N_ACTIONS, Keys, Simulation
 from mpev2.domains import DOMAINS, ENTITY_TYPES, Domain, check_env, default_capacity, get_domain, n_train
 from mpev2.scenarios import SCENARIOS
+from mpev2.spaces import entity_observation_space
 
 RENDER_MODES = ("rgb_array",)
 TEAM_RETURN = "team_return"
@@ -96,17 +97,7 @@ class MPEv2ParallelEnv(ParallelEnv):
         self.metadata = {**self.metadata, "name": f"mpev2_{env}"}
         self.possible_agents = [f"agent_{k}" for k in range(int(w.caps[0]))]
         self.agents: list[str] = []
-        e, f = w.n_slots, w.n_features
-        self._obs_space = gym.spaces.Dict(
-            {
-                Keys.ENTITIES: gym.spaces.Box(-np.inf, np.inf, (e, f), np.float32),
-                Keys.ENTITY_TYPE: gym.spaces.Box(0, w.n_types - 1, (e,), np.int8),
-                Keys.ENTITY_MASK: gym.spaces.Box(0, 1, (e,), np.int8),
-                Keys.LAST_ACTION: gym.spaces.Box(0.0, 1.0, (N_ACTIONS,), np.float32),
-                Keys.STATE: gym.spaces.Box(-np.inf, np.inf, (e, f), np.float32),
-                Keys.STATE_MASK: gym.spaces.Box(0, 1, (e,), np.int8),
-            }
-        )
+        self._obs_space = entity_observation_space(w.n_slots, w.n_features, n_types=w.n_types, n_actions=N_ACTIONS)
         self._act_space = gym.spaces.Discrete(N_ACTIONS)
         self.observation_spaces = dict.fromkeys(self.possible_agents, self._obs_space)
         self.action_spaces = dict.fromkeys(self.possible_agents, self._act_space)

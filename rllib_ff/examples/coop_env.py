@@ -66,6 +66,7 @@ import gymnasium as gym
 import numpy as np
 from mpev2 import Keys
 from mpev2.pettingzoo_env import TEAM_RETURN
+from mpev2.spaces import entity_observation_space
 from ray.rllib.env.multi_agent_env import MultiAgentEnv
 
 AGENTS = ("agent_0", "agent_1")
@@ -94,17 +95,8 @@ class TwoStepGame(MultiAgentEnv):
         unknown = sorted(set(config or {}))
         if unknown:
             raise ValueError(f"TwoStepGame config: unknown key(s) {unknown}; allowed: []")
-        rows = lambda dtype: gym.spaces.Box(0, 1, (_N_ROWS,), dtype)  # noqa: E731
-        table = gym.spaces.Box(0.0, 1.0, (_N_ROWS, _N_FEATURES), np.float32)
-        space = gym.spaces.Dict(
-            {
-                Keys.ENTITIES: table,
-                Keys.ENTITY_TYPE: rows(np.int8),
-                Keys.ENTITY_MASK: rows(np.int8),
-                Keys.LAST_ACTION: gym.spaces.Box(0.0, 1.0, (N_ACTIONS,), np.float32),
-                Keys.STATE: table,
-                Keys.STATE_MASK: rows(np.int8),
-            }
+        space = entity_observation_space(
+            _N_ROWS, _N_FEATURES, n_types=len(TYPE_NAMES), n_actions=N_ACTIONS, low=0.0, high=1.0
         )
         self.possible_agents = list(AGENTS)
         self.agents = []
