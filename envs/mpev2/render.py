@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from mpev2.core import Scenario, World
+from mpev2.fileio import atomic_file
 
 #: Colours per type index (agents blue, then red, green, amber).
 PALETTE = np.array([[52, 101, 164], [204, 0, 0], [78, 154, 6], [237, 160, 0]], dtype=np.uint8)
@@ -65,10 +65,7 @@ def write_animation(frames: Sequence[np.ndarray], path: str | os.PathLike, *, fp
         raise ValueError(f"Animation path must end in .gif or .mp4, got {str(path)!r}")
     if not frames:
         raise ValueError("No frames to write")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=suffix, dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_file(path, suffix=suffix) as tmp:
         if suffix == ".gif":
             from PIL import Image
 
@@ -80,13 +77,6 @@ def write_animation(frames: Sequence[np.ndarray], path: str | os.PathLike, *, fp
             except ImportError as e:  # pragma: no cover - depends on the install
                 raise RuntimeError("Writing .mp4 needs imageio and imageio-ffmpeg; write a .gif instead") from e
             imageio.mimwrite(tmp, list(frames), fps=fps)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the file normal permissions
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 
