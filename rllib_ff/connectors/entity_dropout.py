@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 from ray.rllib.connectors.connector_v2 import ConnectorV2
+from ray.rllib.env.single_agent_episode import SingleAgentEpisode
 
 MODES = ("domain_aware", "uniform")
 ENTITIES = "entities"
@@ -55,6 +56,59 @@ def _check_layout(type_caps: Sequence[int], n_train: Sequence[int], mode: str) -
     if np.any(ntr < 0) or np.any(ntr > np.asarray(caps)):
         raise ValueError(f"n_train must satisfy 0 <= n_train[l] <= type_caps[l] = {caps}, got {list(ntr)}")
     return caps, ntr
+
+
+class DropoutLayout:
+    """Per-row lookup tables for a validated ``(type_caps, n_train, mode)``, built once.
+
+    The kernel works on all type blocks at once: a row's block index ``block`` orders a composite
+    sort key ahead of the random key, so one ``argsort`` ranks droppable rows inside every block.
+    """
+
+    def __init__(self, type_caps: Sequence[int], n_train: Sequence[int], mode: str = "domain_aware") -> None:
+        caps, ntr = _check_layout(type_caps, n_train, mode)
+        self.type_caps, self.n_train, self.mode = caps, ntr, mode
+        self.n_rows = sum(caps)
+        self.block_starts = np.cumsum((0, *caps[:-1]))  # [L]
+        self.block = np.repeat(np.arange(len(caps)), caps)  # [E] type block of every row
+        self.pos_in_block = np.arange(self.n_rows) - self.block_starts[self.block]  # [E]
+        self.not_self = np.ones(self.n_rows, dtype=bool)
+        self.not_self[0] = False  # row 0 = the observing agent, never dropped
+        # Sort-key offsets: block l's keys lie in [3l, 3l + 2], droppable rows' in [3l, 3l + 1).
+        self.key_offset = 3.0 * self.block
+        self.pack_offset = 2 * self.block
+
+
+def _drop(
+    entities: np.ndarray, entity_mask: np.ndarray, layout: DropoutLayout, *, sampled: bool, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """The kernel of :func:`drop_entities` on validated ``[B, E, F]`` / ``[B, E]`` inputs."""
+    n_rows = entities.shape[0]
+    if n_rows == 0:
+        return np.zeros_like(entities), np.zeros_like(entity_mask)
+    present = entity_mask != 0  # [B, E]
+    droppable = present & layout.not_self
+    n_droppable = np.add.reduceat(droppable, layout.block_starts, axis=1)  # [B, L]
+    if sampled:
+        n_drop = rng.integers(0, n_droppable + 1)  # uniform over 0..n_droppable, per row and type
+    else:
+        n_present = np.add.reduceat(present, layout.block_starts, axis=1)
+        n_drop = np.clip(n_present - layout.n_train, 0, n_droppable)
+    # A uniform subset of n_drop droppable rows per block: those with the n_drop smallest random keys.
+    keys = np.where(droppable, rng.random(present.shape), 2.0) + layout.key_offset
+    order = np.argsort(keys, axis=1)
+    batch_rows = np.arange(n_rows)[:, None]  # fancy indexing: cheaper than take/put_along_axis here
+    rank = np.empty_like(order)
+    rank[batch_rows, order] = np.arange(layout.n_rows)
+    drop = droppable & (rank - layout.block_starts[layout.block] < n_drop[:, layout.block])
+    keep = present & ~drop
+    # Pack every block's kept rows first, in their original order (stable sort on block, then "not kept").
+    src = np.argsort(layout.pack_offset + ~keep, axis=1, kind="stable")
+    n_keep = np.add.reduceat(keep, layout.block_starts, axis=1)
+    filled = layout.pos_in_block < n_keep[:, layout.block]  # [B, E]
+    packed = entities[batch_rows, src]  # a copy: the inputs stay untouched
+    packed[~filled] = 0
+    return packed, filled.astype(entity_mask.dtype)
 
 
 def drop_entities(
@@ -81,7 +135,7 @@ def drop_entities(
     Returns:
         New ``(entities, entity_mask)`` arrays with the inputs' shapes and dtypes (inputs untouched).
     """
-    caps, ntr = _check_layout(type_caps, n_train, mode)
+    layout = DropoutLayout(type_caps, n_train, mode)
     if not isinstance(rng, np.random.Generator):
         raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
     entities = np.asarray(entities)
@@ -90,51 +144,22 @@ def drop_entities(
         raise ValueError(f"entities must have shape [B, E, F], got shape {entities.shape}")
     if entity_mask.shape != entities.shape[:2]:
         raise ValueError(f"entity_mask must have shape [B, E] = {entities.shape[:2]}, got {entity_mask.shape}")
-    if sum(caps) != entities.shape[1]:
-        raise ValueError(f"sum(type_caps) = {sum(caps)} must equal the number of entity rows E = {entities.shape[1]}")
-
-    n_rows = entities.shape[0]
-    out_ent = np.zeros_like(entities)
-    out_mask = np.zeros_like(entity_mask)
-    if n_rows == 0:
-        return out_ent, out_mask
-    sampled = explore or mode == "uniform"
-    start = 0
-    for l, cap in enumerate(caps):
-        block = slice(start, start + cap)
-        start += cap
-        present = entity_mask[:, block] != 0  # [B, cap]
-        droppable = present.copy()
-        if l == 0:
-            droppable[:, 0] = False  # the agent itself
-        n_droppable = droppable.sum(axis=1)  # [B]
-        if sampled:
-            n_drop = rng.integers(0, n_droppable + 1)  # uniform over 0..n_droppable, per row
-        else:
-            n_drop = np.clip(present.sum(axis=1) - ntr[l], 0, n_droppable)
-        # Uniform subset of size n_drop among the droppable rows: the n_drop smallest random keys.
-        keys = np.where(droppable, rng.random(present.shape), np.inf)
-        ranks = np.argsort(np.argsort(keys, axis=1, kind="stable"), axis=1, kind="stable")
-        keep = present & ~(droppable & (ranks < n_drop[:, None]))
-        # Pack the kept rows first, in their original order (stable sort on "not kept").
-        src = np.argsort(~keep, axis=1, kind="stable")
-        filled = np.arange(cap)[None, :] < keep.sum(axis=1)[:, None]
-        packed = np.take_along_axis(entities[:, block], src[:, :, None], axis=1)
-        out_ent[:, block] = np.where(filled[:, :, None], packed, 0)
-        out_mask[:, block] = filled
-    return out_ent, out_mask
+    if layout.n_rows != entities.shape[1]:
+        raise ValueError(
+            f"sum(type_caps) = {layout.n_rows} must equal the number of entity rows E = {entities.shape[1]}"
+        )
+    return _drop(entities, entity_mask, layout, sampled=explore or mode == "uniform", rng=rng)
 
 
 def entity_dropout_obs_transform(
     type_caps: Sequence[int], n_train: Sequence[int], mode: str = "domain_aware", *, explore: bool = False
 ) -> Callable[[Mapping[str, np.ndarray], np.random.Generator], dict[str, np.ndarray]]:
     """An ``obs_transform(stacked_obs, rng)`` for :func:`rllib_ff.evaluation.run_episodes`."""
-    _check_layout(type_caps, n_train, mode)
+    layout = DropoutLayout(type_caps, n_train, mode)
+    sampled = explore or mode == "uniform"
 
     def transform(obs: Mapping[str, np.ndarray], rng: np.random.Generator) -> dict[str, np.ndarray]:
-        ent, mask = drop_entities(
-            obs[ENTITIES], obs[ENTITY_MASK], type_caps=type_caps, n_train=n_train, mode=mode, explore=explore, rng=rng
-        )
+        ent, mask = _drop(np.asarray(obs[ENTITIES]), np.asarray(obs[ENTITY_MASK]), layout, sampled=sampled, rng=rng)
         return {**obs, ENTITIES: ent, ENTITY_MASK: mask}
 
     return transform
@@ -168,9 +193,9 @@ class EntityDropout(ConnectorV2):
         **kwargs: Any,
     ) -> None:
         super().__init__(input_observation_space, input_action_space, **kwargs)
-        caps, ntr = _check_layout(type_caps, n_train, mode)
-        self.type_caps = caps
-        self.n_train = tuple(int(n) for n in ntr)
+        self._layout = DropoutLayout(type_caps, n_train, mode)
+        self.type_caps = self._layout.type_caps
+        self.n_train = tuple(int(n) for n in self._layout.n_train)
         self.mode = mode
         self._rng = np.random.default_rng(seed)
 
@@ -185,20 +210,28 @@ class EntityDropout(ConnectorV2):
         metrics: Any = None,
         **kwargs: Any,
     ) -> Any:
-        sa_episodes = list(self.single_agent_episode_iterator(episodes, agents_that_stepped_only=True))
-        if not sa_episodes:
+        # The agents that just stepped are exactly the keys of the episode's latest multi-agent
+        # observation; one lookup per episode (RLlib's single_agent_episode_iterator would do the
+        # same lookup and then a second, per agent, for the observation itself).
+        agent_episodes, observations = [], []
+        for episode in episodes:
+            if isinstance(episode, SingleAgentEpisode):
+                agent_episodes.append(episode)
+                observations.append(episode.get_observations(-1))
+                continue
+            for agent_id, obs in episode.get_observations(-1).items():
+                agent_episodes.append(episode.agent_episodes[agent_id])
+                observations.append(obs)
+        if not agent_episodes:
             return batch
-        observations = [sa.get_observations(indices=-1) for sa in sa_episodes]
-        ent, mask = drop_entities(
+        ent, mask = _drop(
             np.stack([o[ENTITIES] for o in observations]),
             np.stack([o[ENTITY_MASK] for o in observations]),
-            type_caps=self.type_caps,
-            n_train=self.n_train,
-            mode=self.mode,
-            explore=True if explore is None else bool(explore),
+            self._layout,
+            sampled=self.mode == "uniform" or explore is None or bool(explore),
             rng=self._rng,
         )
-        for i, (sa, obs) in enumerate(zip(sa_episodes, observations)):
+        for i, (sa, obs) in enumerate(zip(agent_episodes, observations)):
             sa.set_observations(new_data={**obs, ENTITIES: ent[i], ENTITY_MASK: mask[i]}, at_indices=-1)
         # RLlib's default pieces build the OBS column from the episodes' (now dropped) observations.
         return batch
