@@ -84,7 +84,12 @@ def main(argv: Sequence[str] | None = None) -> None:
             rows = []
             for domain in args.eval_domains:
                 returns = ppo.evaluate_team_returns(
-                    algo, args.env, domain, args.eval_episodes, args.seed + ppo.EVAL_SEED_OFFSET
+                    algo,
+                    args.env,
+                    domain,
+                    args.eval_episodes,
+                    args.seed + ppo.EVAL_SEED_OFFSET,
+                    flicker_fusion=args.flicker_fusion,
                 )
                 rows.append(ppo.summarize(domain, returns))
             print(f"\n{args.env}: PPO (shared module) trained {args.iterations} iterations on {args.train_domain}")

@@ -132,3 +132,31 @@ def test_ppo_with_entity_dropout_trains_on_ood(ray_session: None, mode: str) -> 
         assert [ppo.env_steps_sampled(r) > 0 for r in results] == [True] * ITERATIONS
     finally:
         algo.stop()
+
+
+def _mask_counts_per_type(masks: list[np.ndarray]) -> list[np.ndarray]:
+    caps, _ = ppo.ff_layout(ENV)
+    return [b.sum(axis=1) for b in np.split(np.stack(masks), np.cumsum(caps)[:-1], axis=1)]
+
+
+@pytest.mark.slow
+def test_greedy_evaluation_applies_flicker_fusion(trained: tuple[Any, list[dict[str, Any]]], monkeypatch) -> None:
+    """``flicker_fusion=...`` drops down to N_train entities per type before the module sees them."""
+    algo, _ = trained
+    _, n_train = ppo.ff_layout(ENV)
+    seen: list[np.ndarray] = []
+    flatten = ppo.flatten_agent_obs
+
+    def spy(obs: Any) -> np.ndarray:
+        seen.append(np.asarray(obs["entity_mask"]).copy())
+        return flatten(obs)
+
+    monkeypatch.setattr(ppo, "flatten_agent_obs", spy)
+    ppo.evaluate_team_returns(algo, ENV, DOMAIN, 1, SEED)
+    assert any((c > n).any() for c, n in zip(_mask_counts_per_type(seen), n_train))  # OOD: more than N_train
+    seen.clear()
+    returns = ppo.evaluate_team_returns(algo, ENV, DOMAIN, 1, SEED, flicker_fusion="domain_aware")
+    counts = _mask_counts_per_type(seen)
+    assert all((c <= n).all() for c, n in zip(counts, n_train)), [c.max() for c in counts]
+    assert any((c == n).any() for c, n in zip(counts, n_train))  # dropped down to N_train, not below
+    assert math.isfinite(returns[0])

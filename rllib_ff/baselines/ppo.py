@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -158,18 +158,23 @@ def make_flatten_connector(env: Any = None, spaces: Any = None, device: Any = No
     return FlattenEntityObs()
 
 
+def ff_layout(env_name: str) -> tuple[list[int], list[int]]:
+    """``(type_caps, n_train)`` of MPEv2 ``env_name`` in type order, for EntityDropout."""
+    from mpev2.domains import ENTITY_TYPES, default_capacity, n_train
+
+    types = ENTITY_TYPES[env_name]
+    caps, ntr = default_capacity(env_name), n_train(env_name)
+    return [caps[t] for t in types], [ntr[t] for t in types]
+
+
 def make_ff_flatten_connector(
     env: Any = None, spaces: Any = None, device: Any = None, *, env_name: str, mode: str, seed: int | None
 ) -> list[Any]:
     """EntityDropout (N_train and slot layout of MPEv2 ``env_name``) then :class:`FlattenEntityObs`."""
-    from mpev2.domains import ENTITY_TYPES, default_capacity, n_train
-
     from rllib_ff.connectors import EntityDropout
 
-    types = ENTITY_TYPES[env_name]
-    caps, ntr = default_capacity(env_name), n_train(env_name)
-    dropout = EntityDropout(type_caps=[caps[t] for t in types], n_train=[ntr[t] for t in types], mode=mode, seed=seed)
-    return [dropout, FlattenEntityObs()]
+    caps, ntr = ff_layout(env_name)
+    return [EntityDropout(type_caps=caps, n_train=ntr, mode=mode, seed=seed), FlattenEntityObs()]
 
 
 def map_to_shared(agent_id: Any, episode: Any = None, **kwargs: Any) -> str:
@@ -267,12 +272,26 @@ def shared_module(algo_or_module: Algorithm | RLModule) -> RLModule:
     raise TypeError(f"Expected an Algorithm or RLModule, got {type(algo_or_module).__name__}")
 
 
-def greedy_actions(module: RLModule, obs: Mapping[str, Mapping[str, np.ndarray]]) -> dict[str, int]:
-    """Deterministic (``explore=False``) actions of ``module`` for every agent in ``obs``."""
+def greedy_actions(
+    module: RLModule,
+    obs: Mapping[str, Mapping[str, np.ndarray]],
+    *,
+    obs_transform: Callable[[Mapping[str, np.ndarray], np.random.Generator], Mapping[str, np.ndarray]] | None = None,
+    rng: np.random.Generator | None = None,
+) -> dict[str, int]:
+    """Deterministic (``explore=False``) actions of ``module`` for every agent in ``obs``.
+
+    ``obs_transform(stacked_obs, rng)`` (e.g. FlickerFusion's evaluation dropout,
+    :func:`rllib_ff.connectors.entity_dropout_obs_transform`) is applied to the agents'
+    observations stacked per key before they are flattened.
+    """
     ids = list(obs)
     if not ids:
         return {}
     device = next(module.parameters(), torch.empty(0)).device
+    if obs_transform is not None:
+        stacked = obs_transform({k: np.stack([obs[a][k] for a in ids]) for k in obs[ids[0]]}, rng)
+        obs = {a: {k: v[i] for k, v in stacked.items()} for i, a in enumerate(ids)}
     flat = torch.from_numpy(np.stack([flatten_agent_obs(obs[a]) for a in ids])).to(device)
     with torch.no_grad():
         out = module.forward_inference({Columns.OBS: flat})
@@ -289,8 +308,13 @@ def evaluate_team_returns(
     seed: int,
     *,
     max_entities: Any = None,
+    flicker_fusion: str | None = None,
 ) -> list[float]:
     """Greedy team return of ``episodes`` episodes on a fresh ``MPEv2Env(evaluation=True)``.
+
+    ``flicker_fusion`` (``"domain_aware"`` | ``"uniform"``, as given to :func:`build_ppo_config`)
+    applies FlickerFusion's evaluation-time (``explore=False``) entity dropout to every agent's
+    observation at every step, with a generator seeded by ``seed``.
 
     Episode ``k`` is the ``k``-th episode of one env seeded with ``seed`` (the env's generator
     continues across resets), so results are reproducible per ``seed``. Actions are given only
@@ -301,6 +325,11 @@ def evaluate_team_returns(
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     module = shared_module(algo_or_module)
+    transform, rng = None, np.random.default_rng(seed)
+    if flicker_fusion is not None:
+        from rllib_ff.connectors import entity_dropout_obs_transform
+
+        transform = entity_dropout_obs_transform(*ff_layout(env), mode=flicker_fusion, explore=False)
     rl_env = mpev2.MPEv2Env(
         {
             _CFG_ENV: env,
@@ -315,7 +344,7 @@ def evaluate_team_returns(
         obs, infos = rl_env.reset()
         team_return = 0.0
         while True:
-            actions = greedy_actions(module, obs)
+            actions = greedy_actions(module, obs, obs_transform=transform, rng=rng)
             obs, _, terms, truncs, infos = rl_env.step(actions)
             if infos:
                 team_return = float(next(iter(infos.values()))[TEAM_RETURN])
