@@ -1,14 +1,35 @@
-"""Per-env QMIX defaults from ``tune_configs/defaults/<env>.yaml`` and the method registry.
+"""Per-env QMIX defaults, per-(env, method) sweep configs and the method registry.
 
-Each YAML has ``budget`` (``total_env_steps``, ``test_interval``, ``test_episodes``), ``common``
-(QMIXConfig attributes for both backbones) and ``mlp`` / ``attention`` (per-backbone values).
-``METHODS`` is the one registry of method names: method -> QMIXConfig overrides.
+Defaults, ``tune_configs/defaults/<env>.yaml``: ``budget`` (``total_env_steps``,
+``test_interval``, ``test_episodes``), ``common`` (QMIXConfig attributes for both backbones) and
+``mlp`` / ``attention`` (per-backbone values). ``METHODS`` is the one registry of method names:
+method -> QMIXConfig overrides.
+
+Sweeps, ``tune_configs/<env>/<method>.yaml`` (:func:`load_sweep_config`), exactly the keys
+:data:`SWEEP_KEYS`:
+
+- ``env`` (one of ``mpev2.ENVS``) and ``method`` (one of ``METHODS``): must match the file's
+  location when it lies under ``tune_configs/``;
+- ``num_samples``: a positive int (Tune's ``num_samples``: trials drawn, or repeats of a grid);
+- ``metric`` (one of :data:`METRICS`, the first is the default) and ``mode`` (:data:`MODES`);
+- ``budget``: exactly :data:`BUDGET_KEYS`, positive ints;
+- ``search_space``: QMIXConfig ``training()`` / env-runner key -> exactly one sampler
+  ``{name: args}`` with ``name`` in :data:`SAMPLERS`: ``choice`` / ``grid`` ``[v, ...]``,
+  ``uniform`` ``[lo, hi]``, ``loguniform`` ``[lo, hi]`` (0 < lo), ``randint`` ``[lo, hi]`` (ints,
+  ``hi`` exclusive as in ``tune.randint``); lo < hi;
+- ``fixed``: values held fixed on top of the defaults (same keys as ``search_space``, never both;
+  ``flicker_fusion``: a mapping of ``QMIXConfig.flicker_fusion()`` arguments, FlickerFusion
+  methods only, without the ``enabled`` / ``mode`` the method sets).
+
+A trial's ``build_config(env, method, overrides=...)`` overrides are
+:func:`sweep_trial_overrides` = ``{**fixed, **sampled}``.
 """
 
 from __future__ import annotations
 
 import inspect
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
@@ -94,3 +115,220 @@ def training_overrides(env: str, method: str) -> dict[str, Any]:
     method_cfg = dict(check_method(method))
     d = load_defaults(env)
     return {**d["common"], **d[method_cfg["backbone"]], **method_cfg}
+
+
+# ---------------------------------------------------------------------------- sweep configs
+#: Top-level keys of a sweep config (all required).
+SWEEP_KEYS = ("env", "method", "num_samples", "metric", "mode", "budget", "search_space", "fixed")
+#: Sampler names of ``search_space`` values (``grid``: ``tune.grid_search``).
+SAMPLERS = ("choice", "grid", "uniform", "loguniform", "randint")
+#: Tuning metrics a trial reports; the first (greedy in-domain team return) is the default.
+METRICS = (
+    "eval_team_return_mean",
+    "train_team_return_mean",
+    "eval_ood1_team_return_mean",
+    "eval_ood2_team_return_mean",
+)
+MODES = ("max", "min")
+#: Domains each metric needs evaluated (in-domain always: it is the default metric's).
+METRIC_DOMAINS: Mapping[str, tuple[str, ...]] = MappingProxyType(
+    {
+        "eval_team_return_mean": ("in_domain",),
+        "train_team_return_mean": ("in_domain",),
+        "eval_ood1_team_return_mean": ("in_domain", "ood1"),
+        "eval_ood2_team_return_mean": ("in_domain", "ood2"),
+    }
+)
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    """A validated ``tune_configs/<env>/<method>.yaml`` (see the module docstring)."""
+
+    path: Path
+    env: str
+    method: str
+    num_samples: int
+    metric: str
+    mode: str
+    budget: dict[str, int]
+    search_space: dict[str, dict[str, list]]
+    fixed: dict[str, Any]
+
+    def param_space(self) -> dict[str, Any]:
+        """Tune ``param_space``: search key -> ``tune.choice`` / ``grid_search`` / ... domain."""
+        from ray import tune
+
+        make = {
+            "choice": lambda a: tune.choice(list(a)),
+            "grid": lambda a: tune.grid_search(list(a)),
+            "uniform": lambda a: tune.uniform(*a),
+            "loguniform": lambda a: tune.loguniform(*a),
+            "randint": lambda a: tune.randint(*a),
+        }
+        return {key: make[name](args) for key, spec in self.search_space.items() for name, args in spec.items()}
+
+    def eval_domains(self) -> tuple[str, ...]:
+        """Domains a trial evaluates on to report ``metric`` (``"in_domain"`` first)."""
+        return METRIC_DOMAINS[self.metric]
+
+
+def sweep_config_path(env: str, method: str) -> Path:
+    """``tune_configs/<env>/<method>.yaml`` (checks ``env`` and ``method``)."""
+    mpev2.domains.check_env(env)
+    check_method(method)
+    return CONFIG_DIR / env / f"{method}.yaml"
+
+
+def _is_real(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _check_sampler(where: str, spec: Any) -> None:
+    """Raise a ValueError (``where`` first) unless ``spec`` is ``{sampler: valid args}``."""
+    if not isinstance(spec, Mapping) or len(spec) != 1 or next(iter(spec)) not in SAMPLERS:
+        raise ValueError(
+            f"{where} must be exactly one sampler {{name: args}} with name in {list(SAMPLERS)}, got {spec!r}"
+        )
+    ((name, args),) = spec.items()
+    if name in ("choice", "grid"):
+        if not isinstance(args, list) or not args:
+            raise ValueError(f"{where}.{name} needs a non-empty list of values, got {args!r}")
+        if any(a == b for i, a in enumerate(args) for b in args[i + 1 :]):
+            raise ValueError(f"{where}.{name} has repeated values: {args!r}")
+        return
+    ok_type = _is_int if name == "randint" else _is_real
+    kind = "ints" if name == "randint" else "numbers (write 1.0e-4: YAML reads 1e-4 as a string)"
+    if not isinstance(args, list) or len(args) != 2 or not all(map(ok_type, args)):
+        raise ValueError(f"{where}.{name} needs [lo, hi] with lo, hi {kind}, got {args!r}")
+    lo, hi = args
+    if name == "loguniform" and lo <= 0:
+        raise ValueError(f"{where}.loguniform needs 0 < lo < hi, got {args!r}")
+    if not lo < hi:
+        raise ValueError(f"{where}.{name} needs lo < hi, got {args!r}")
+
+
+def _ff_keys() -> tuple[str, ...]:
+    from rllib_ff.qmix.qmix import QMIXConfig
+
+    return tuple(k for k in inspect.signature(QMIXConfig.flicker_fusion).parameters if k != "self")
+
+
+def _check_fixed_ff(path: Path, method: str, value: Any) -> dict[str, Any]:
+    """``fixed.flicker_fusion`` completed with the method's own ``flicker_fusion`` values."""
+    method_ff = METHODS[method].get(FLICKER_FUSION)
+    where = f"{path}: fixed.{FLICKER_FUSION}"
+    if method_ff is None:
+        ff_methods = [m for m, v in METHODS.items() if FLICKER_FUSION in v]
+        raise ValueError(f"{where}: method {method!r} has no FlickerFusion; allowed only for {ff_methods}")
+    if not isinstance(value, Mapping):
+        raise ValueError(f"{where} must be a mapping of QMIXConfig.flicker_fusion() arguments, got {value!r}")
+    allowed = [k for k in _ff_keys() if k not in method_ff]
+    bad = sorted(set(value) - set(allowed))
+    if bad:
+        raise ValueError(f"{where}: key(s) {bad} not allowed (the method sets {sorted(method_ff)}); allowed: {allowed}")
+    # build_config replaces the method's flicker_fusion mapping with an override: keep its values.
+    return {**method_ff, **value}
+
+
+def load_sweep_config(path: str | Path) -> SweepConfig:
+    """The validated sweep config at ``path`` (schema: the module docstring).
+
+    Every problem is a ValueError whose message starts with ``path`` and names the field.
+    """
+    path = Path(path)
+    data = load_yaml(path)
+    unknown = [k for k in data if k not in SWEEP_KEYS]
+    if unknown:
+        raise ValueError(f"{path}: unknown key(s) {unknown}; allowed: {list(SWEEP_KEYS)}")
+    missing = [k for k in SWEEP_KEYS if k not in data]
+    if missing:
+        raise ValueError(f"{path}: missing key(s) {missing}; required: {list(SWEEP_KEYS)}")
+
+    def one_of(field: str, allowed: tuple[str, ...] | Mapping[str, Any]) -> str:
+        value = data[field]
+        if not isinstance(value, str) or value not in allowed:
+            raise ValueError(f"{path}: {field}={value!r} is not allowed; allowed: {list(allowed)}")
+        return value
+
+    env = one_of("env", mpev2.ENVS)
+    method = one_of("method", METHODS)
+    try:
+        rel = path.resolve().relative_to(CONFIG_DIR.resolve())
+    except ValueError:
+        rel = None  # outside tune_configs/: the location says nothing
+    if rel is not None and rel.parts != (env, f"{method}.yaml"):
+        raise ValueError(
+            f"{path}: env={env!r} / method={method!r} disagree with the file's location "
+            f"tune_configs/{rel.as_posix()}; expected tune_configs/{env}/{method}.yaml"
+        )
+    num_samples = data["num_samples"]
+    if not _is_int(num_samples) or num_samples <= 0:
+        raise ValueError(f"{path}: num_samples must be a positive int, got {num_samples!r}")
+    metric = one_of("metric", METRICS)
+    mode = one_of("mode", MODES)
+
+    budget = data["budget"]
+    if not isinstance(budget, Mapping) or set(budget) != set(BUDGET_KEYS):
+        keys = sorted(budget) if isinstance(budget, Mapping) else budget
+        raise ValueError(f"{path}: budget must have exactly the keys {list(BUDGET_KEYS)}, got {keys!r}")
+    for key in BUDGET_KEYS:
+        if not _is_int(budget[key]) or budget[key] <= 0:
+            raise ValueError(f"{path}: budget.{key} must be a positive int, got {budget[key]!r}")
+
+    search_space, fixed = data["search_space"], data["fixed"]
+    for field, value in (("search_space", search_space), ("fixed", fixed)):
+        if not isinstance(value, Mapping):
+            raise ValueError(f"{path}: {field} must be a mapping, got {value!r}")
+    if not search_space:
+        raise ValueError(f"{path}: search_space is empty; give at least one key -> sampler")
+    allowed = settable_keys()
+    method_keys = set(METHODS[method])
+    for field, keys in (("search_space", list(search_space)), ("fixed", [k for k in fixed if k != FLICKER_FUSION])):
+        for key in keys:
+            if key not in allowed:
+                raise ValueError(
+                    f"{path}: {field}.{key} is not a QMIXConfig training/env-runner field; "
+                    f"allowed: {sorted(allowed - method_keys)}"
+                )
+            if key in method_keys:
+                raise ValueError(f"{path}: {field}.{key} is set by method {method!r} ({dict(METHODS[method])})")
+    if FLICKER_FUSION in search_space:
+        raise ValueError(f"{path}: search_space.{FLICKER_FUSION} cannot be sampled; put it in fixed")
+    both = sorted(set(search_space) & set(fixed))
+    if both:
+        raise ValueError(f"{path}: search_space and fixed both set {both}; a key is either sampled or fixed")
+    for key, spec in search_space.items():
+        _check_sampler(f"{path}: search_space.{key}", spec)
+    fixed = dict(fixed)
+    if FLICKER_FUSION in fixed:
+        fixed[FLICKER_FUSION] = _check_fixed_ff(path, method, fixed[FLICKER_FUSION])
+
+    return SweepConfig(
+        path=path,
+        env=env,
+        method=method,
+        num_samples=num_samples,
+        metric=metric,
+        mode=mode,
+        budget={k: budget[k] for k in BUDGET_KEYS},
+        search_space={k: {n: list(a) for n, a in spec.items()} for k, spec in search_space.items()},
+        fixed=fixed,
+    )
+
+
+def sweep_trial_overrides(cfg: SweepConfig, sampled: Mapping[str, Any]) -> dict[str, Any]:
+    """``build_config(cfg.env, cfg.method, overrides=...)`` of one trial: ``{**cfg.fixed, **sampled}``.
+
+    ``sampled`` has exactly the search keys (pick them out of Tune's trial config), so a typo or a
+    missing key never falls back to the defaults silently.
+    """
+    if set(sampled) != set(cfg.search_space):
+        raise ValueError(
+            f"{cfg.path}: sampled keys {sorted(sampled)} must equal the search_space keys {sorted(cfg.search_space)}"
+        )
+    return {**cfg.fixed, **sampled}

@@ -13,12 +13,12 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import itertools
-import re
 from pathlib import Path
 
 import mpev2
 import pytest
 import yaml
+from conftest import uncommented_keys
 from mpev2 import register_rllib_envs
 from ray.tune.registry import ENV_CREATOR, _global_registry
 
@@ -104,25 +104,15 @@ def test_build_config_validates(env: str, method: str) -> None:
 
 
 # ---------------------------------------------------------------------------- comments
-KEY_LINE = re.compile(r"^(?P<indent>\s*)(?P<key>[A-Za-z_][\w]*):(?P<rest>.*)$")
-
-
 @pytest.mark.parametrize("env", mpev2.ENVS)
 def test_every_key_line_has_a_comment(env: str) -> None:
     """Every key with a value carries a non-empty ``# comment`` (section headers excepted)."""
     text = yaml_files()[env].read_text()
-    seen = 0
-    for lineno, line in enumerate(text.splitlines(), 1):
-        m = KEY_LINE.match(line)
-        if not m or line.lstrip().startswith("#"):
-            continue
-        if not m["indent"] and not m["rest"].strip():
-            assert m["key"] in SECTIONS, f"{env}.yaml:{lineno}: unknown section header {line!r}"
-            continue
-        seen += 1
-        assert re.search(r"\S\s+#\s*\S", m["rest"]), f"{env}.yaml:{lineno}: no comment on {line.strip()!r}"
-    n_keys = sum(len(v) for v in yaml.safe_load(text).values())
-    assert seen == n_keys, "every key is on its own line"
+    problems, n_lines = uncommented_keys(text, f"{env}.yaml", headers=SECTIONS, header_comments=False)
+    assert not problems, "\n".join(problems)
+    data = yaml.safe_load(text)
+    n_keys = len(data) + sum(len(v) for v in data.values())
+    assert n_lines == n_keys, "every key is on its own line"
 
 
 # ---------------------------------------------------------------------------- bad input
