@@ -1,0 +1,241 @@
+"""Ray Tune sweeps of one (env, method) sweep config (``tune_configs/<env>/<method>.yaml``).
+
+``make_tuner(cfg, storage=..., name=...)`` builds a :class:`ray.tune.Tuner` over
+:func:`qmix_trial`; ``restore_tuner(path, cfg)`` continues an interrupted sweep.
+
+A trial (:func:`qmix_trial`):
+
+- builds ``build_config(env, method, seed=seed, overrides={**fixed, **sampled})`` (the per-env
+  defaults, then the sweep's fixed values, then the trial's sampled point), trains in-domain;
+- every ``budget.test_interval`` env steps (and at the end) evaluates greedily on each domain the
+  metric needs (in-domain by default: OOD stays unseen while tuning) and makes one Tune report with
+  the metrics in :data:`REPORT_KEYS` plus ``eval_<domain>_team_return_mean`` and a checkpoint
+  (the algorithm, so a restored trial continues where it stopped, with its replay buffer
+  re-filled by sampling; ``progress.json`` holds the next evaluation step);
+- stops at ``budget.total_env_steps`` env steps. A trial whose checkpoint already reached the
+  budget reports that checkpoint's metrics again and returns without training.
+
+Resources: one trial = the trial process (learner, 1 CPU) + ``num_env_runners`` env runners
+(1 CPU each), requested as one placement group, so on a Ray cluster (``RAY_ADDRESS``) Tune runs as
+many trials at once as the nodes fit and places them on any node. Failures are retried
+(``FailureConfig(max_failures=...)``) from the trial's latest checkpoint. Logs: Tune's CSV
+(``progress.csv``), JSON and TensorBoard files per trial under ``<storage>/<name>/``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from rllib_ff.configs import SweepConfig
+from rllib_ff.qmix.constants import TEAM_RETURN_MEAN
+
+#: Key of the trial's fixed context inside Tune's ``param_space``.
+SWEEP_CONTEXT = "sweep"
+PROGRESS_FILE = "progress.json"
+ALGO_DIR = "algo"
+#: Keys every report carries (besides ``eval_<domain>_team_return_mean``).
+ENV_STEPS = "env_steps"
+TRAIN_RETURN = "train_team_return_mean"
+EVAL_RETURN = "eval_team_return_mean"  # in-domain greedy return (= eval_in_domain_team_return_mean)
+NODE_ID = "node_id"
+REPORT_KEYS = (ENV_STEPS, TRAIN_RETURN, EVAL_RETURN, NODE_ID)
+
+#: ``--smoke``: a budget and fixed values small enough to check the whole pipeline in a minute.
+SMOKE_BUDGET = {"total_env_steps": 800, "test_interval": 400, "test_episodes": 2}
+SMOKE_FIXED = {
+    "hidden_dim": 16,
+    "num_envs_per_env_runner": 2,
+    "train_batch_size": 2,
+    "mixing_embed_dim": 8,
+    "hypernet_embed_dim": 16,
+    "replay_buffer_config": {"capacity": 100},
+    "epsilon": [[0, 1.0], [400, 0.05]],
+}
+SMOKE_SAMPLES = 2
+
+
+def eval_key(domain: str) -> str:
+    return f"eval_{domain}_team_return_mean"
+
+
+def smoke_config(cfg: SweepConfig) -> SweepConfig:
+    """``cfg`` with the tiny :data:`SMOKE_BUDGET` / :data:`SMOKE_FIXED` and :data:`SMOKE_SAMPLES` trials."""
+    from dataclasses import replace
+
+    fixed = {**cfg.fixed, **{k: v for k, v in SMOKE_FIXED.items() if k not in cfg.search_space}}
+    return replace(cfg, budget=dict(SMOKE_BUDGET), fixed=fixed, num_samples=min(cfg.num_samples, SMOKE_SAMPLES))
+
+
+def trial_context(cfg: SweepConfig, *, seed: int, num_env_runners: int) -> dict[str, Any]:
+    """The JSON-able part of a trial's parameters that every trial shares."""
+    return {
+        "env": cfg.env,
+        "method": cfg.method,
+        "seed": int(seed),
+        "num_env_runners": int(num_env_runners),
+        "budget": dict(cfg.budget),
+        "fixed": dict(cfg.fixed),
+        "eval_domains": list(cfg.eval_domains()),
+        "search_keys": sorted(cfg.search_space),
+    }
+
+
+def _restore(algo: Any, checkpoint: Any) -> dict[str, Any]:
+    with checkpoint.as_directory() as d:
+        algo.restore_from_path(str(Path(d, ALGO_DIR).resolve()))
+        return json.loads(Path(d, PROGRESS_FILE).read_text())
+
+
+def qmix_trial(params: Mapping[str, Any]) -> None:
+    """Tune function trainable: one QMIX training run (see the module docstring)."""
+    import ray
+    from ray import tune
+
+    from rllib_ff.experiment import build_config
+
+    ctx = params[SWEEP_CONTEXT]
+    sampled = {k: params[k] for k in ctx["search_keys"]}
+    budget = ctx["budget"]
+    overrides = {**ctx["fixed"], **sampled}
+    config = build_config(
+        ctx["env"], ctx["method"], seed=ctx["seed"], overrides=overrides, num_env_runners=ctx["num_env_runners"]
+    )
+    config = config.evaluation(evaluation_duration=budget["test_episodes"])
+    algo = config.build_algo()
+    try:
+        progress = {ENV_STEPS: 0, "next_test": budget["test_interval"], "last": None}
+        checkpoint = tune.get_checkpoint()
+        if checkpoint is not None:
+            progress = _restore(algo, checkpoint)
+            if progress[ENV_STEPS] >= budget["total_env_steps"] and progress["last"] is not None:
+                tune.report(progress["last"])  # finished before an interruption: nothing to redo
+                return
+        steps = progress[ENV_STEPS]
+        while steps < budget["total_env_steps"]:
+            result = algo.train()
+            steps = int(result["env_runners"]["num_env_steps_sampled_lifetime"])
+            if steps < progress["next_test"] and steps < budget["total_env_steps"]:
+                continue
+            while progress["next_test"] <= steps:
+                progress["next_test"] += budget["test_interval"]
+            metrics = {
+                ENV_STEPS: steps,
+                TRAIN_RETURN: float(result.get(TEAM_RETURN_MEAN, float("nan"))),
+                NODE_ID: ray.get_runtime_context().get_node_id(),  # where the trial ran (cluster tests)
+            }
+            for domain in ctx["eval_domains"]:
+                ev = algo.evaluate(domain=domain)["evaluation"]["env_runners"]
+                metrics[eval_key(domain)] = float(ev[TEAM_RETURN_MEAN])
+            metrics[EVAL_RETURN] = metrics[eval_key("in_domain")]
+            progress.update({ENV_STEPS: steps, "last": metrics, "time": time.time()})
+            with tempfile.TemporaryDirectory() as tmp:
+                algo.save_to_path(str(Path(tmp, ALGO_DIR).resolve()))
+                Path(tmp, PROGRESS_FILE).write_text(json.dumps(progress))
+                tune.report(metrics, checkpoint=tune.Checkpoint.from_directory(tmp))
+    finally:
+        algo.stop()
+
+
+def trial_resources(cfg: SweepConfig, *, num_env_runners: int) -> Any:
+    """One placement group per trial: the trial (learner) plus its env runners, 1 CPU each."""
+    from ray import tune
+
+    bundles = [{"CPU": 1}] + [{"CPU": 1}] * num_env_runners
+    return tune.PlacementGroupFactory(bundles, strategy="PACK")
+
+
+def _trainable(cfg: SweepConfig, num_env_runners: int) -> Any:
+    from ray import tune
+
+    return tune.with_resources(qmix_trial, trial_resources(cfg, num_env_runners=num_env_runners))
+
+
+def _run_config(cfg: SweepConfig, *, storage: str | os.PathLike, name: str, max_failures: int, verbose: int) -> Any:
+    from ray import tune
+    from ray.tune.logger import CSVLoggerCallback, JsonLoggerCallback, TBXLoggerCallback
+
+    reporter = tune.CLIReporter(
+        metric_columns={ENV_STEPS: "env steps", EVAL_RETURN: "eval return", TRAIN_RETURN: "train return"},
+        parameter_columns=sorted(cfg.search_space),
+        max_report_frequency=30,
+    )
+    return tune.RunConfig(
+        name=name,
+        storage_path=str(Path(storage).resolve()),
+        failure_config=tune.FailureConfig(max_failures=max_failures),
+        checkpoint_config=tune.CheckpointConfig(num_to_keep=2),
+        callbacks=[CSVLoggerCallback(), JsonLoggerCallback(), TBXLoggerCallback()],
+        progress_reporter=reporter,
+        verbose=verbose,
+    )
+
+
+def make_tuner(
+    cfg: SweepConfig,
+    *,
+    storage: str | os.PathLike,
+    name: str,
+    seed: int = 0,
+    num_env_runners: int = 1,
+    max_failures: int = 2,
+    max_concurrent_trials: int | None = None,
+    verbose: int = 1,
+) -> Any:
+    """A Tuner for ``cfg``: ``num_samples`` trials of :func:`qmix_trial` (see the module docstring)."""
+    from ray import tune
+
+    param_space = {**cfg.param_space(), SWEEP_CONTEXT: trial_context(cfg, seed=seed, num_env_runners=num_env_runners)}
+    return tune.Tuner(
+        _trainable(cfg, num_env_runners),
+        param_space=param_space,
+        tune_config=tune.TuneConfig(
+            metric=cfg.metric,
+            mode=cfg.mode,
+            num_samples=cfg.num_samples,
+            max_concurrent_trials=max_concurrent_trials,
+        ),
+        run_config=_run_config(cfg, storage=storage, name=name, max_failures=max_failures, verbose=verbose),
+    )
+
+
+def restore_tuner(path: str | os.PathLike, cfg: SweepConfig, *, num_env_runners: int = 1) -> Any:
+    """Continue the sweep stored at ``path``: finished trials are kept, unfinished ones resume from
+    their latest checkpoint, errored ones too (``resume_errored``)."""
+    from ray import tune
+
+    return tune.Tuner.restore(
+        str(Path(path).resolve()),
+        trainable=_trainable(cfg, num_env_runners),
+        resume_unfinished=True,
+        resume_errored=True,
+    )
+
+
+def summarize(results: Any, cfg: SweepConfig) -> list[dict[str, Any]]:
+    """One row per trial: its sampled parameters, final metrics and status, best first."""
+    rows = []
+    for r in results:
+        params = {k: r.config.get(k) for k in sorted(cfg.search_space)}
+        metrics = r.metrics or {}
+        rows.append(
+            {
+                **params,
+                ENV_STEPS: metrics.get(ENV_STEPS),
+                cfg.metric: metrics.get(cfg.metric),
+                "error": None if r.error is None else type(r.error).__name__,
+                "path": r.path,
+            }
+        )
+    sign = -1.0 if cfg.mode == "max" else 1.0
+    rows.sort(key=lambda row: (row[cfg.metric] is None, sign * (row[cfg.metric] or 0.0)))
+    return rows
+
+
+def trial_dirs(experiment: str | os.PathLike) -> Sequence[Path]:
+    return sorted(p for p in Path(experiment).iterdir() if p.is_dir() and p.name.startswith("qmix_trial"))

@@ -1,0 +1,153 @@
+"""``scripts/sweep.py`` end to end, as a user runs it (subprocesses, real Ray Tune, tiny budgets).
+
+- A sweep whose driver is SIGKILLed mid-run and then resumed with ``--resume`` finishes with
+  every trial terminated; the trial that had finished before the kill is kept as it was (no new
+  reports) and no trial starts over from scratch (each trial's reported env steps never go back).
+- On a two-node local ``ray.cluster_utils.Cluster`` (``RAY_ADDRESS``), two concurrent trials run
+  on both nodes.
+- A bad config is refused with a message naming the file and the field.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from rllib_ff.sweep import ENV_STEPS, NODE_ID, SMOKE_FIXED
+
+ROOT = Path(__file__).resolve().parents[1]
+BUDGET = {"total_env_steps": 800, "test_interval": 400, "test_episodes": 2}
+
+
+def write_config(path: Path, lrs: list[float]) -> Path:
+    cfg = {
+        "env": "spread",
+        "method": "qmix_mlp",
+        "num_samples": 1,
+        "metric": "eval_team_return_mean",
+        "mode": "max",
+        "budget": BUDGET,
+        "search_space": {"lr": {"grid": lrs}},
+        "fixed": SMOKE_FIXED,
+    }
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def sweep_cmd(config: Path, storage: Path, *extra: str) -> list[str]:
+    return [sys.executable, str(ROOT / "scripts" / "sweep.py"), str(config), "--storage", str(storage), *extra]
+
+
+def sweep_env(**extra: str) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    return {**env, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1", **extra}
+
+
+def reports(trial_dir: Path) -> list[dict]:
+    f = trial_dir / "result.json"
+    if not f.exists():
+        return []
+    return [json.loads(line) for line in f.read_text().splitlines() if line.strip()]
+
+
+def trials(experiment: Path) -> dict[str, list[dict]]:
+    if not experiment.exists():
+        return {}
+    return {p.name: reports(p) for p in sorted(experiment.iterdir()) if p.is_dir() and p.name.startswith("qmix_trial")}
+
+
+def test_sweep_killed_and_resumed_keeps_finished_trials(tmp_path: Path) -> None:
+    config = write_config(tmp_path / "sweep.yaml", [3e-4, 5e-4, 1e-3])
+    storage, name = tmp_path / "storage", "killme"
+    experiment = storage / name
+    log = open(tmp_path / "first.log", "w")
+    cmd = sweep_cmd(config, storage, "--name", name, "--num-cpus", "2", "--max-concurrent", "1")
+    proc = subprocess.Popen(
+        cmd, cwd=ROOT, env=sweep_env(), stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+    )
+    deadline = time.time() + 300
+    try:
+        while True:  # kill once one trial has finished and the next has reported (and checkpointed)
+            state = trials(experiment)
+            done = [t for t, r in state.items() if r and r[-1][ENV_STEPS] >= BUDGET["total_env_steps"]]
+            started = [t for t, r in state.items() if r and t not in done]
+            if done and started:
+                break
+            assert proc.poll() is None, (tmp_path / "first.log").read_text()[-3000:]
+            assert time.time() < deadline, "sweep did not get far enough in time"
+            time.sleep(0.5)
+        os.kill(proc.pid, signal.SIGKILL)  # the driver only ...
+        proc.wait()
+    finally:
+        time.sleep(1.0)
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)  # ... then whatever Ray processes it left behind
+        except ProcessLookupError:
+            pass
+    finished_before = {t: state[t] for t in done}
+    time.sleep(2.0)
+    before_resume = trials(experiment)
+
+    out = subprocess.run(
+        [*cmd, "--resume"], cwd=ROOT, env=sweep_env(), capture_output=True, text=True, timeout=400, check=False
+    )
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    after = trials(experiment)
+    assert len(after) == 3
+    for t, rows in after.items():
+        steps = [r[ENV_STEPS] for r in rows]
+        assert steps[-1] >= BUDGET["total_env_steps"], (t, steps)
+        assert steps == sorted(steps), f"{t} started over: {steps}"
+        assert steps.count(steps[0]) == 1, f"{t} ran its first interval twice: {steps}"
+    for t, rows in finished_before.items():
+        assert after[t] == before_resume[t], f"finished trial {t} was run again"
+        assert len(after[t]) == len(rows)
+    summary = json.loads((experiment / "summary.json").read_text())
+    assert len(summary["trials"]) == 3 and not any(r["error"] for r in summary["trials"])
+    for trial in after:  # Tune's CSV and TensorBoard logs per trial
+        assert (experiment / trial / "progress.csv").exists()
+        assert list((experiment / trial).glob("events.out.tfevents*"))
+
+
+def test_two_node_cluster_places_trials_on_both_nodes(tmp_path: Path) -> None:
+    from ray.cluster_utils import Cluster
+
+    cluster = Cluster(initialize_head=True, connect=False, head_node_args={"num_cpus": 2})
+    try:
+        cluster.add_node(num_cpus=2)
+        cluster.wait_for_nodes()
+        node_ids = {n.node_id for n in cluster.list_all_nodes()}
+        assert len(node_ids) == 2
+        config = write_config(tmp_path / "sweep.yaml", [3e-4, 5e-4])
+        storage = tmp_path / "storage"
+        out = subprocess.run(
+            sweep_cmd(config, storage, "--name", "cluster"),  # 2 CPUs per trial: one trial fits a node
+            cwd=ROOT,
+            env=sweep_env(RAY_ADDRESS=cluster.address),
+            capture_output=True,
+            text=True,
+            timeout=400,
+            check=False,
+        )
+        assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+        placed = {rows[-1][NODE_ID] for rows in trials(storage / "cluster").values()}
+        assert placed == node_ids
+    finally:
+        cluster.shutdown()
+
+
+@pytest.mark.parametrize(("change", "field"), [({"num_samples": 0}, "num_samples"), ({"metric": "reward"}, "metric")])
+def test_bad_config_is_refused_naming_file_and_field(tmp_path: Path, change: dict, field: str) -> None:
+    config = write_config(tmp_path / "bad.yaml", [3e-4])
+    config.write_text(yaml.safe_dump({**yaml.safe_load(config.read_text()), **change}))
+    out = subprocess.run(sweep_cmd(config, tmp_path / "s"), cwd=ROOT, env=sweep_env(), capture_output=True, text=True)
+    assert out.returncode != 0
+    assert "bad.yaml" in out.stderr and field in out.stderr, out.stderr[-2000:]
