@@ -382,3 +382,24 @@ def test_evaluate_script_rejects_bad_checkpoint(
         evaluate_script.main(["--checkpoint", str(tmp_path / "nope"), "--env", SPREAD, "--out", str(tmp_path / "r")])
     assert "rllib_ff checkpoint" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("suffix", [".gif", ".mp4"])
+def test_render_script_renders_trained_team(spread_run: dict[str, Any], tmp_path: Path, suffix: str) -> None:
+    """``scripts/render.py --checkpoint ... --domain ood1 --out x.mp4|gif``: one frame per step of an OOD1 episode."""
+    import imageio.v3 as iio
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "render.py"
+    spec = importlib.util.spec_from_file_location("_script_render", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    out = tmp_path / f"team{suffix}"
+    argv = ["--checkpoint", str(spread_run["path"]), "--env", SPREAD, "--domain", "ood1", "--out", str(out)]
+    assert module.main(argv) == 0
+    frames = iio.imread(out, index=None)
+    spread_t_max = 100  # SPEC.md section 2
+    assert frames.shape[0] == spread_t_max + 1 and frames.shape[-1] == 3  # reset frame + one per step
+    assert frames.std() > 0
+    assert [p.name for p in tmp_path.iterdir()] == [out.name]  # written atomically: no temp file left
