@@ -5,6 +5,13 @@
 trains until the budget, evaluates every ``test_interval`` env steps (in-domain, greedy,
 ``test_episodes`` episodes), appends each evaluation to ``<out>/eval.csv`` and finally writes
 ``<out>/checkpoint``. Files are written atomically (temp file / directory + rename).
+
+``eval.csv`` columns: ``CSV_FIELDS`` (``eval_team_return_mean`` / ``_std``: the greedy evaluation
+in the config's own env, i.e. in-domain, exactly as without ``eval_domains``), then for each
+domain of ``run(..., eval_domains=...)`` (default ``("in_domain",)``)
+``eval_<domain>_team_return_mean`` / ``_std``: the same greedy evaluation (same module, episodes
+and reset seeds) in that MPEv2 domain, so OOD reward curves come out of one training run. The
+in-domain column reuses the in-domain evaluation when the config trains in-domain.
 """
 
 from __future__ import annotations
@@ -16,10 +23,11 @@ import shutil
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import mpev2
 from mpev2.fileio import atomic_file, current_umask
 
 from rllib_ff.configs import FLICKER_FUSION, RUNNER_KEYS, load_defaults, training_overrides
@@ -37,6 +45,32 @@ CSV_FIELDS = (
     "train_team_return_mean",
     "epsilon",
 )
+#: Training is always in-domain: ``run`` evaluates this domain unless told otherwise.
+DEFAULT_EVAL_DOMAINS = ("in_domain",)
+
+
+def domain_columns(domain: str) -> tuple[str, str]:
+    """``eval.csv`` columns of the periodic greedy evaluation in ``domain``: (mean, std)."""
+    return f"eval_{domain}_team_return_mean", f"eval_{domain}_team_return_std"
+
+
+def check_eval_domains(eval_domains: Sequence[str]) -> tuple[str, ...]:
+    """``eval_domains`` as a tuple; ``ValueError`` unless it is a non-empty, duplicate-free
+    sequence of ``mpev2.DOMAINS``."""
+    allowed = list(mpev2.DOMAINS)
+    if isinstance(eval_domains, str) or not isinstance(eval_domains, Sequence) or not eval_domains:
+        raise ValueError(f"eval_domains must be a non-empty sequence of domains from {allowed}, got {eval_domains!r}")
+    unknown = [d for d in eval_domains if d not in mpev2.DOMAINS]
+    if unknown:
+        raise ValueError(f"eval_domains: unknown domain(s) {unknown}; allowed: {allowed}")
+    if len(set(eval_domains)) != len(eval_domains):
+        raise ValueError(f"eval_domains lists a domain twice: {list(eval_domains)}")
+    return tuple(eval_domains)
+
+
+def csv_fields(eval_domains: Sequence[str] = DEFAULT_EVAL_DOMAINS) -> tuple[str, ...]:
+    """Columns of ``eval.csv`` for ``run(..., eval_domains=eval_domains)``."""
+    return CSV_FIELDS + tuple(c for d in eval_domains for c in domain_columns(d))
 
 
 def build_config(
@@ -63,6 +97,23 @@ def build_config(
         .evaluation(evaluation_duration=test_episodes)
         .debugging(seed=seed)
     )
+
+
+def init_ray(*, num_cpus: int | None = 2) -> bool:
+    """Join the Ray cluster at ``RAY_ADDRESS`` if set, else start a local Ray with ``num_cpus``.
+
+    Does nothing when Ray already runs in this process; returns whether this call started it
+    (so the caller knows whether to ``ray.shutdown()``).
+    """
+    import ray
+
+    if ray.is_initialized():
+        return False
+    if os.environ.get("RAY_ADDRESS"):
+        ray.init(include_dashboard=False)  # ray.init reads RAY_ADDRESS itself
+    else:
+        ray.init(num_cpus=num_cpus, include_dashboard=False)
+    return True
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -93,9 +144,9 @@ def save_checkpoint(algo: Any, path: Path) -> Path:
     return path
 
 
-def _rows_to_csv(rows: list[dict[str, Any]]) -> str:
+def _rows_to_csv(rows: list[dict[str, Any]], fields: Sequence[str] = CSV_FIELDS) -> str:
     buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=CSV_FIELDS)
+    writer = csv.DictWriter(buf, fieldnames=list(fields))
     writer.writeheader()
     writer.writerows(rows)
     return buf.getvalue()
@@ -109,10 +160,17 @@ def run(
     out_dir: str | os.PathLike | None = None,
     log: Callable[[str], None] | None = None,
     algo: Any = None,
+    eval_domains: Sequence[str] = DEFAULT_EVAL_DOMAINS,
 ) -> tuple[Any, list[dict[str, Any]]]:
-    """Train to ``total_env_steps``; returns ``(algo, eval rows)``. See the module docstring."""
+    """Train to ``total_env_steps``; returns ``(algo, eval rows)``. See the module docstring.
+
+    ``eval_domains``: MPEv2 domains evaluated at every test interval (``eval_<domain>_*`` columns).
+    """
     if total_env_steps <= 0 or test_interval <= 0:
         raise ValueError(f"total_env_steps and test_interval must be positive, got {total_env_steps}, {test_interval}")
+    eval_domains = check_eval_domains(eval_domains)
+    fields = csv_fields(eval_domains)
+    trains_in_domain = (config.env_config or {}).get("domain", "in_domain") == "in_domain"
     log = log or (lambda s: print(s, file=sys.stderr, flush=True))
     out = Path(out_dir) if out_dir is not None else None
     algo = algo or config.build_algo()
@@ -122,20 +180,32 @@ def run(
 
     def evaluate(iteration: int, train_result: Mapping[str, Any]) -> None:
         ev = algo.evaluate()["evaluation"]["env_runners"]
-        rows.append(
-            {
-                "env_steps": steps,
-                "iteration": iteration,
-                "wall_s": round(time.time() - start, 1),
-                "eval_team_return_mean": ev[TEAM_RETURN_MEAN],
-                "eval_team_return_std": ev[TEAM_RETURN_STD],
-                "train_team_return_mean": train_result.get(TEAM_RETURN_MEAN, float("nan")),
-                "epsilon": train_result.get(EPSILON, float("nan")),
-            }
-        )
-        log(f"[eval] env_steps={steps} team_return={ev[TEAM_RETURN_MEAN]:.2f} +- {ev[TEAM_RETURN_STD]:.2f}")
+        per_domain = {}
+        for domain in eval_domains:
+            if domain == "in_domain" and trains_in_domain:
+                per_domain[domain] = ev  # the same module, episodes and seeds: no need to run it twice
+            else:
+                per_domain[domain] = algo.evaluate(domain=domain)["evaluation"]["env_runners"]
+        row = {
+            "env_steps": steps,
+            "iteration": iteration,
+            "wall_s": round(time.time() - start, 1),
+            "eval_team_return_mean": ev[TEAM_RETURN_MEAN],
+            "eval_team_return_std": ev[TEAM_RETURN_STD],
+            "train_team_return_mean": train_result.get(TEAM_RETURN_MEAN, float("nan")),
+            "epsilon": train_result.get(EPSILON, float("nan")),
+        }
+        for domain, res in per_domain.items():
+            mean_col, std_col = domain_columns(domain)
+            row[mean_col], row[std_col] = res[TEAM_RETURN_MEAN], res[TEAM_RETURN_STD]
+        rows.append(row)
+        line = f"[eval] env_steps={steps} team_return={ev[TEAM_RETURN_MEAN]:.2f} +- {ev[TEAM_RETURN_STD]:.2f}"
+        others = [d for d in eval_domains if d != "in_domain" or not trains_in_domain]
+        if others:
+            line += "  " + "  ".join(f"{d}={per_domain[d][TEAM_RETURN_MEAN]:.2f}" for d in others)
+        log(line)
         if out is not None:
-            atomic_write_text(out / EVAL_CSV, _rows_to_csv(rows))
+            atomic_write_text(out / EVAL_CSV, _rows_to_csv(rows, fields))
 
     result: Mapping[str, Any] = {}
     evaluate(0, result)

@@ -1,0 +1,386 @@
+"""The benchmark pipeline (``rllib_ff.benchmark``, ``scripts/benchmark.py``).
+
+Unit tests on hand-made results (no training): the table's mean ± std over seeds, bold/underline
+placement with ties, the IQM against hand computations, the bootstrap CI, plan validation (every
+bad plan names the file and the field), the report writer on fake run folders. One end-to-end
+test (``slow``, about 30 s) runs the real script on a tiny plan and recomputes ``table.md`` from
+``results.csv`` with pandas.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import re
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import mpev2
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+from PIL import Image
+
+import rllib_ff.benchmark as bm
+from rllib_ff.configs import METHODS
+from rllib_ff.experiment import CSV_FIELDS, EVAL_CSV, build_config, csv_fields, run
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "scripts" / "benchmark.py"
+PLANS = ROOT / "plans"
+
+GOOD_PLAN = {
+    "name": "t",
+    "envs": ["spread"],
+    "methods": ["qmix_mlp", "ff_mlp"],
+    "seeds": [0, 1],
+    "budget": {"total_env_steps": 800, "test_interval": 400, "test_episodes": 2},
+    "eval": {"episodes": 3, "seed": 50000},
+    "overrides": {"hidden_dim": 16},
+}
+
+
+def load_script():
+    spec = importlib.util.spec_from_file_location("benchmark_script", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def write_plan(tmp_path: Path, data, name: str = "plan.yaml") -> Path:
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(data) if not isinstance(data, str) else data)
+    return path
+
+
+def frame(rows: list[tuple]) -> pd.DataFrame:
+    """results rows ``(env, domain, method, seed, [returns...])`` -> a results.csv-like frame."""
+    out = []
+    for env, domain, method, seed, returns in rows:
+        for i, r in enumerate(returns):
+            out.append(
+                {"env": env, "domain": domain, "method": method, "seed": seed, "episode": i, "team_return": float(r)}
+            )
+    return pd.DataFrame(out)
+
+
+# ====================================================================== statistics
+def test_iqm_matches_hand_computation() -> None:
+    # 8 values: floor(8/4) = 2 cut at each end -> mean of the middle four.
+    vals = [100.0, -100.0, 3.0, 1.0, 50.0, 2.0, -50.0, 4.0]
+    assert bm.iqm(vals) == pytest.approx((1 + 2 + 3 + 4) / 4)
+    assert bm.iqm(np.arange(1, 9)) == pytest.approx(4.5)
+    # 5 values: one cut at each end; 3 values: none cut (floor(3/4) = 0).
+    assert bm.iqm([10, 0, 1, 2, -10]) == pytest.approx(1.0)
+    assert bm.iqm([1, 2, 6]) == pytest.approx(3.0)
+    scipy_stats = pytest.importorskip("scipy.stats")
+    rng = np.random.default_rng(0)
+    for n in (4, 7, 10, 30):
+        x = rng.normal(size=n)
+        assert bm.iqm(x) == pytest.approx(scipy_stats.trim_mean(x, 0.25))
+
+
+def test_iqm_bootstrap_ci() -> None:
+    assert bm.iqm_bootstrap_ci(np.full((2, 5), -3.0)) == (-3.0, -3.0)
+    data = np.random.default_rng(1).normal(size=(3, 15))
+    lo, hi = bm.iqm_bootstrap_ci(data)
+    assert lo < bm.iqm(data) < hi
+    assert bm.iqm_bootstrap_ci(data) == (lo, hi)  # fixed rng seed: reproducible
+    with pytest.raises(ValueError, match="seeds, episodes"):
+        bm.iqm_bootstrap_ci([1.0, 2.0])
+
+
+@pytest.mark.parametrize(
+    ("values", "marks"),
+    [
+        ([1.0, 3.0, 2.0], ["", "best", "second"]),
+        ([3.0, 3.0, 2.0, 1.0], ["best", "best", "second", ""]),  # tie for best: next value is second
+        ([3.0, 2.0, 2.0, 1.0], ["best", "second", "second", ""]),  # tie for second
+        ([2.0, 2.0], ["best", "best"]),  # all equal: nobody second
+        ([5.0], ["best"]),
+        ([-1.004, -1.001, -2.0], ["best", "best", "second"]),  # compared as printed (2 decimals)
+        ([float("nan"), -4.0, -5.0], ["", "best", "second"]),
+    ],
+)
+def test_rank_marks(values, marks) -> None:
+    assert bm.rank_marks(values) == marks
+
+
+def test_table_mean_std_over_seeds_and_marks() -> None:
+    results = frame(
+        [
+            # spread OOD1: a: seed means 2 and 6 -> 4.00 ± 2.00; b: 1 and 1 -> 1.00 ± 0.00; c: 5, 3 -> 4.00 ± 1.00
+            ("spread", "ood1", "a", 0, [1, 3]),
+            ("spread", "ood1", "a", 1, [5, 7]),
+            ("spread", "ood1", "b", 0, [0, 2]),
+            ("spread", "ood1", "b", 1, [1, 1]),
+            ("spread", "ood1", "c", 0, [5, 5]),
+            ("spread", "ood1", "c", 1, [2, 4]),
+            # spread OOD2: a -10, b -20, c -30 (one seed each... plus a second seed of a)
+            ("spread", "ood2", "a", 0, [-10, -10]),
+            ("spread", "ood2", "a", 1, [-12, -8]),
+            ("spread", "ood2", "b", 0, [-20]),
+            ("spread", "ood2", "c", 0, [-30]),
+            # tag OOD1 only for a and b (c missing -> "n/a"); tag OOD2 missing for all
+            ("tag", "ood1", "a", 0, [-1.5]),
+            ("tag", "ood1", "b", 0, [-0.5]),
+        ]
+    )
+    text = bm.format_table(results, ["a", "b", "c"], ["spread", "tag"])
+    table = bm.parse_markdown_table(text)
+    assert list(table.columns) == ["spread OOD1", "spread OOD2", "tag OOD1", "tag OOD2"]
+    assert list(table.index) == ["a", "b", "c"]
+    assert table.loc["a", "spread OOD1"] == "4.00 ± 2.00"
+    assert table.loc["b", "spread OOD1"] == "1.00 ± 0.00"
+    assert table.loc["c", "spread OOD1"] == "4.00 ± 1.00"
+    assert table.loc["a", "spread OOD2"] == "-10.00 ± 0.00"
+    assert table.loc["c", "tag OOD1"] == bm.MISSING and table.loc["a", "tag OOD2"] == bm.MISSING
+    rows = {ln.split("|")[1].strip(): [c.strip() for c in ln.split("|")[2:-1]] for ln in text.splitlines()[2:]}
+    # a and c tie for best on spread OOD1 (both bold), b is second.
+    assert rows["a"][0] == "**4.00 ± 2.00**" and rows["c"][0] == "**4.00 ± 1.00**"
+    assert rows["b"][0] == "<u>1.00 ± 0.00</u>"
+    assert rows["a"][1].startswith("**") and rows["b"][1].startswith("<u>") and rows["c"][1] == "-30.00 ± 0.00"
+    assert rows["b"][2] == "**-0.50 ± 0.00**" and rows["a"][2] == "<u>-1.50 ± 0.00</u>"
+    # The same numbers from pandas directly.
+    per_seed = results.groupby(["env", "domain", "method", "seed"])["team_return"].mean()
+    stats = per_seed.groupby(["env", "domain", "method"]).agg(["mean", lambda s: s.std(ddof=0)])
+    assert stats.loc[("spread", "ood1", "a")].tolist() == pytest.approx([4.0, 2.0])
+
+
+def test_iqm_table_pools_episodes_of_all_seeds() -> None:
+    a0, a1 = [0, 1, 2, 3], [4, 5, 6, 100]
+    results = frame([("spread", d, "a", s, r) for d in bm.OOD_DOMAINS for s, r in ((0, a0), (1, a1))])
+    summary = bm.iqm_summary(results)
+    assert summary["iqm"].tolist() == pytest.approx([bm.iqm(a0 + a1)] * 2)
+    assert bm.iqm(a0 + a1) == pytest.approx((2 + 3 + 4 + 5) / 4)
+    table = bm.parse_markdown_table(bm.format_iqm_table(results, ["a"], ["spread"]))
+    assert table.loc["a", "spread OOD1"].startswith("3.50 [")
+
+
+# ====================================================================== plans
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        ({"colour": 1}, "colour"),
+        ({"name": None}, "name"),
+        ({"name": "a/b"}, "name"),
+        ({"envs": ["mars"]}, "envs"),
+        ({"envs": []}, "envs"),
+        ({"methods": ["qmix_lstm"]}, "methods"),
+        ({"methods": ["ff_mlp", "ff_mlp"]}, "methods"),
+        ({"seeds": [-1]}, "seeds"),
+        ({"seeds": [0, 0]}, "seeds"),
+        ({"seeds": "0"}, "seeds"),
+        ({"budget": {"total_env_steps": 800, "test_interval": 400}}, "budget.test_episodes"),
+        ({"budget": {"total_env_steps": 0, "test_interval": 400, "test_episodes": 2}}, "budget.total_env_steps"),
+        ({"budget": {"total_env_steps": 1, "test_interval": 1, "test_episodes": 1, "x": 1}}, "budget"),
+        ({"budget": "paper"}, "budget"),
+        ({"eval": {"episodes": 0}}, "eval.episodes"),
+        ({"eval": {"episodes": 3, "seed": 1}}, "eval.seed"),  # overlaps training seed 1
+        ({"eval": {"episodes": 3, "seed": 10000}}, "eval.seed"),  # overlaps periodic eval seeds
+        ({"eval": {"runs": 3}}, "eval"),
+        ({"overrides": {"backbone": "attention"}}, "overrides.backbone"),
+        ({"overrides": {"flicker_fusion": {"enabled": True}}}, "overrides.flicker_fusion"),
+        ({"overrides": {"learning_rate": 0.1}}, "overrides.learning_rate"),
+        ({"overrides": [1]}, "overrides"),
+    ],
+)
+def test_bad_plan_names_file_and_field(tmp_path: Path, change: dict, field: str) -> None:
+    data = {**GOOD_PLAN, **change}
+    path = write_plan(tmp_path, data)
+    with pytest.raises(ValueError) as info:
+        bm.load_plan(path)
+    msg = str(info.value)
+    assert str(path) in msg and f": {field}:" in msg
+
+
+@pytest.mark.parametrize("key", bm.REQUIRED_KEYS)
+def test_plan_missing_key(tmp_path: Path, key: str) -> None:
+    path = write_plan(tmp_path, {k: v for k, v in GOOD_PLAN.items() if k != key})
+    with pytest.raises(ValueError, match=rf"plan\.yaml: {key}: is missing"):
+        bm.load_plan(path)
+
+
+def test_plan_not_yaml_or_not_a_mapping(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="not valid YAML"):
+        bm.load_plan(write_plan(tmp_path, "name: [unclosed"))
+    with pytest.raises(ValueError, match="top level"):
+        bm.load_plan(write_plan(tmp_path, "- 1\n- 2\n"))
+    with pytest.raises(ValueError, match="cannot read"):
+        bm.load_plan(tmp_path / "missing.yaml")
+
+
+def test_plan_bad_override_value_fails_before_training(tmp_path: Path) -> None:
+    plan = bm.load_plan(write_plan(tmp_path, {**GOOD_PLAN, "overrides": {"lr": -1.0}}))
+    with pytest.raises(ValueError, match=r"plan\.yaml: overrides: .*lr"):
+        plan.check_configs()
+
+
+def test_good_plan(tmp_path: Path) -> None:
+    plan = bm.load_plan(write_plan(tmp_path, GOOD_PLAN))
+    assert plan.envs == ("spread",) and plan.methods == ("qmix_mlp", "ff_mlp") and plan.seeds == (0, 1)
+    assert plan.budget("spread") == bm.Budget(800, 400, 2)
+    assert plan.evaluation == bm.EvalSpec(3, 50000) and dict(plan.overrides) == {"hidden_dim": 16}
+    assert plan.runs() == [
+        ("spread", "qmix_mlp", 0),
+        ("spread", "ff_mlp", 0),
+        ("spread", "qmix_mlp", 1),
+        ("spread", "ff_mlp", 1),
+    ]
+    assert plan.benchmarks() == [("spread", "ood1"), ("spread", "ood2")]
+    plan.check_configs()
+    minimal = {k: GOOD_PLAN[k] for k in bm.REQUIRED_KEYS}
+    plan = bm.load_plan(write_plan(tmp_path, minimal))
+    assert plan.evaluation == bm.EvalSpec(15, 50000) and dict(plan.overrides) == {}
+
+
+def test_shipped_plans() -> None:
+    small = bm.load_plan(PLANS / "small.yaml")
+    assert small.name == "small" and small.envs == ("spread",) and small.methods == ("qmix_mlp", "ff_mlp")
+    assert len(small.seeds) == 2 and small.budget("spread") == bm.Budget(40000, 20000, 5)
+    small.check_configs()
+    paper = bm.load_plan(PLANS / "paper.yaml")
+    assert set(paper.envs) == set(mpev2.ENVS) and set(paper.methods) == set(METHODS) and len(paper.seeds) == 5
+    assert all(paper.budget(env) == bm.Budget(3_000_000, 20_000, 15) for env in mpev2.ENVS)
+    assert dict(paper.overrides) == {}
+    for path in (PLANS / "small.yaml", PLANS / "paper.yaml"):
+        lines = path.read_text().splitlines()
+        top = [ln.split(":")[0] for ln in lines if ln and not ln.startswith(("#", " "))]
+        assert top == list(bm.PLAN_KEYS)
+        keys = [ln for ln in lines if re.match(r"\s*\w+:", ln)]
+        assert all(" # " in ln for ln in keys), f"{path}: every key has a comment"
+
+
+def test_run_rejects_unknown_eval_domains() -> None:
+    config = build_config("spread", "qmix_mlp")
+    for bad, words in ((("in_domain", "ood3"), "unknown domain"), ("ood1", "non-empty sequence"), ((), "non-empty")):
+        with pytest.raises(ValueError, match=words) as info:
+            run(config, total_env_steps=10, test_interval=10, eval_domains=bad)
+        assert "eval_domains" in str(info.value)
+    with pytest.raises(ValueError, match="twice"):
+        run(config, total_env_steps=10, test_interval=10, eval_domains=("ood1", "ood1"))
+    assert csv_fields()[: len(CSV_FIELDS)] == CSV_FIELDS
+    assert csv_fields(("ood2",))[len(CSV_FIELDS) :] == ("eval_ood2_team_return_mean", "eval_ood2_team_return_std")
+
+
+# ====================================================================== reports (no training)
+def fake_runs(bench: Path, plan: bm.Plan, rng: np.random.Generator, skip: tuple = ()) -> None:
+    for env, method, seed in plan.runs():
+        if (env, method, seed) in skip:
+            continue
+        out = bm.run_dir(bench, env, method, seed)
+        out.mkdir(parents=True)
+        returns = {d: rng.normal(-100, 10, plan.evaluation.episodes).tolist() for d in bm.EVAL_DOMAINS}
+        done = {"episodes": plan.evaluation.episodes, "seed": plan.evaluation.seed, "returns": returns}
+        (out / bm.FINAL_EVAL).write_text(json.dumps(done))
+        rows = {"env_steps": [0, 400, 800]}
+        for c in CSV_FIELDS[1:]:
+            rows[c] = [0.0, 1.0, 2.0]
+        for d in bm.EVAL_DOMAINS:
+            rows[f"eval_{d}_team_return_mean"] = rng.normal(-100, 10, 3)
+            rows[f"eval_{d}_team_return_std"] = [1.0, 1.0, 1.0]
+        pd.DataFrame(rows).to_csv(out / EVAL_CSV, index=False)
+
+
+def test_write_reports_from_fake_runs(tmp_path: Path) -> None:
+    plan = bm.load_plan(write_plan(tmp_path, {**GOOD_PLAN, "envs": ["spread", "tag"]}))
+    bench = tmp_path / "out" / plan.name
+    fake_runs(bench, plan, np.random.default_rng(0), skip=(("tag", "ff_mlp", 1),))
+    with pytest.raises(ValueError, match="tag/ff_mlp/seed1"):
+        bm.write_reports(plan, bench)
+    paths = bm.write_reports(plan, bench, allow_missing=True, log=lambda s: None)
+    assert set(paths) == set(bm.REPORT_FILES) and all(p.is_file() for p in paths.values())
+    assert "Missing runs (1)" in (bench / bm.TABLE_MD).read_text()
+    results = pd.read_csv(bench / bm.RESULTS_CSV)
+    assert len(results) == (len(plan.runs()) - 1) * 3 * plan.evaluation.episodes
+    assert set(results["benchmark"]) == {
+        f"{e} {lab}" for e in ("spread", "tag") for lab in ("OOD1", "OOD2", "in-domain")
+    }
+    assert (results["eval_seed"] == plan.evaluation.seed + results["episode"]).all()
+    curves = pd.read_csv(bench / bm.CURVES_CSV)
+    assert len(curves) == (len(plan.runs()) - 1) * 3 * 3
+    for png in (bm.CURVES_PNG, bm.BOXPLOT_PNG):
+        with Image.open(bench / png) as im:
+            im.verify()
+    # The script's --only-report path writes the same files.
+    os.remove(bench / bm.TABLE_MD)
+    assert load_script().main([str(plan.source), "--out", str(tmp_path / "out"), "--only-report"]) == 0
+    assert (bench / bm.TABLE_MD).is_file()
+
+
+# ====================================================================== end to end
+TINY_OVERRIDES = {
+    "hidden_dim": 16,
+    "mixing_embed_dim": 8,
+    "hypernet_embed_dim": 16,
+    "num_envs_per_env_runner": 2,
+    "train_batch_size": 2,
+    "replay_buffer_config": {"capacity": 50},
+    "target_network_update_freq": 2,
+    "epsilon": [[0, 1.0], [600, 0.05]],
+}
+
+
+def expected_table(results: pd.DataFrame, methods: list[str], envs: list[str]) -> pd.DataFrame:
+    """table.md's cells recomputed independently from results.csv."""
+    cells = {}
+    ood = results[results["domain"].isin(["ood1", "ood2"])]
+    per_seed = ood.groupby(["env", "domain", "method", "seed"])["team_return"].mean().reset_index()
+    for (env, domain, method), g in per_seed.groupby(["env", "domain", "method"]):
+        col = f"{env} {domain.upper()}"
+        cells[method, col] = f"{g['team_return'].mean():.2f} ± {g['team_return'].std(ddof=0):.2f}"
+    cols = [f"{e} {d}" for e in envs for d in ("OOD1", "OOD2")]
+    return pd.DataFrame([[cells[m, c] for c in cols] for m in methods], index=methods, columns=cols)
+
+
+@pytest.mark.slow
+def test_benchmark_end_to_end(ray_session: None, tmp_path: Path) -> None:
+    plan_data = {
+        "name": "tiny",
+        "envs": ["spread"],
+        "methods": ["qmix_mlp", "ff_mlp"],
+        "seeds": [0],
+        "budget": {"total_env_steps": 600, "test_interval": 300, "test_episodes": 2},
+        "eval": {"episodes": 3, "seed": 50000},
+        "overrides": TINY_OVERRIDES,
+    }
+    plan_path = write_plan(tmp_path, plan_data)
+    out = tmp_path / "out"
+    script = load_script()
+    assert script.main([str(plan_path), "--out", str(out)]) == 0
+    bench = out / "tiny"
+    for name in ("results.csv", "table.md", "iqm.md", "curves.png", "boxplot.png"):
+        assert (bench / name).is_file(), name
+    for png in ("curves.png", "boxplot.png"):
+        with Image.open(bench / png) as im:
+            assert im.format == "PNG" and im.size[0] > 300 and im.size[1] > 200
+            im.load()
+    results = pd.read_csv(bench / "results.csv")
+    assert set(results["domain"]) == set(mpev2.DOMAINS) and set(results["method"]) == {"qmix_mlp", "ff_mlp"}
+    assert len(results) == 2 * 3 * 3  # methods x domains x episodes
+    assert (results["env_steps"] >= 600).all()
+    table = bm.parse_markdown_table((bench / "table.md").read_text())
+    pd.testing.assert_frame_equal(table, expected_table(results, ["qmix_mlp", "ff_mlp"], ["spread"]))
+    # Periodic evaluation in every domain: the curves' raw data.
+    for method in ("qmix_mlp", "ff_mlp"):
+        ev = pd.read_csv(bm.run_dir(bench, "spread", method, 0) / EVAL_CSV)
+        assert list(ev.columns) == list(csv_fields(bm.EVAL_DOMAINS))
+        assert ev["env_steps"].iloc[0] == 0 and ev["env_steps"].iloc[-1] >= 600 and len(ev) == 3
+        assert (ev["eval_in_domain_team_return_mean"] == ev["eval_team_return_mean"]).all()
+    # A second call trains nothing (the checkpoints exist) and reuses the final evaluations.
+    ckpt = bm.run_dir(bench, "spread", "qmix_mlp", 0) / "checkpoint"
+    mtime = ckpt.stat().st_mtime_ns
+    logs: list[str] = []
+    bm.run_benchmark(bm.load_plan(plan_path), out, log=logs.append)
+    assert ckpt.stat().st_mtime_ns == mtime
+    assert sum("not trained again" in s for s in logs) == 2
+    pd.testing.assert_frame_equal(pd.read_csv(bench / "results.csv"), results)
+    # A changed plan under the same name is refused rather than mixed in.
+    changed = write_plan(tmp_path, {**plan_data, "overrides": {**TINY_OVERRIDES, "lr": 1e-3}}, "changed.yaml")
+    with pytest.raises(ValueError, match="another spec"):
+        bm.run_benchmark(bm.load_plan(changed), out, log=logs.append)
+    with pytest.raises(SystemExit):
+        script.main([str(write_plan(tmp_path, {**plan_data, "envs": ["mars"]}, "bad.yaml"))])
