@@ -1,14 +1,14 @@
-"""Quickstart: short in-domain QMIX training on Spread, zero-shot OOD evaluation, a GIF.
+"""Quickstart: short in-domain QMIX-MLP and FlickerFusion-MLP training on Spread, zero-shot OOD evaluation, a GIF.
 
-    python scripts/quickstart.py [--steps 40000] [--seed 0] [--out runs/quickstart]
+    python scripts/quickstart.py [--methods qmix_mlp,ff_mlp] [--steps 150000] [--seed 0] [--out runs/quickstart]
 
 Trains each method in ``--methods`` on MPEv2 Spread in-domain for ``--steps`` env steps with
 the settings of a short budget (epsilon annealed over the first half, 8 updates per 8 sampled
 episodes, target copies every 16 episodes, lr 5e-4; the paper's values are tuned for 3M steps),
 evaluates every final checkpoint greedily on
 in-domain, OOD1 and OOD2 (15 episodes, evaluation seeds distinct from training), prints a
-table of team returns (mean +- std), writes ``results.json`` and a GIF of the first method's
-team on OOD2.
+table of team returns (mean +- std), writes ``results.json`` and a GIF of the last method's
+team (FlickerFusion by default) on OOD2.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import mpev2
 
 from rllib_ff.configs import METHODS
 from rllib_ff.evaluation import evaluate
-from rllib_ff.experiment import CHECKPOINT_DIR, atomic_write_text, build_config, run
+from rllib_ff.experiment import CHECKPOINT_DIR, atomic_write_text, build_config, init_ray, run
 
 EVAL_SEED = 10_000
 #: Overrides for budgets of a few hundred thousand env steps (see the module docstring).
@@ -36,7 +36,7 @@ SHORT_BUDGET = {"num_updates_per_iteration": 8, "target_network_update_freq": 16
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="spread", choices=mpev2.ENVS)
-    p.add_argument("--methods", default="qmix_mlp", help=f"comma-separated, from {list(METHODS)}")
+    p.add_argument("--methods", default="qmix_mlp,ff_mlp", help=f"comma-separated, from {list(METHODS)}")
     p.add_argument("--steps", type=int, default=150_000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--episodes", type=int, default=15)
@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     import ray
 
     out = Path(args.out)
-    ray.init(num_cpus=2, include_dashboard=False, ignore_reinit_error=True)
+    init_ray(num_cpus=2)
     start = time.time()
     results: dict[str, dict[str, dict]] = {}
     try:
@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         print(f"{method:<16}{cells}")
     atomic_write_text(out / "results.json", json.dumps(results, indent=2))
-    gif = render_team(out / methods[0] / CHECKPOINT_DIR, args.env, out / f"{args.env}_{methods[0]}_ood2.gif")
+    gif = render_team(out / methods[-1] / CHECKPOINT_DIR, args.env, out / f"{args.env}_{methods[-1]}_ood2.gif")
     print(f"\nwrote {out / 'results.json'} and {gif} in {time.time() - start:.0f} s")
     return 0
 

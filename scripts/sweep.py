@@ -28,7 +28,7 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from rllib_ff.configs import METRICS, load_sweep_config
-from rllib_ff.experiment import atomic_write_text
+from rllib_ff.experiment import atomic_write_text, init_ray
 from rllib_ff.sweep import make_tuner, restore_tuner, smoke_config, summarize
 
 
@@ -63,10 +63,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import ray
 
-    if os.environ.get("RAY_ADDRESS"):
-        ray.init(include_dashboard=False)  # joins the cluster RAY_ADDRESS points at
-    else:
-        ray.init(num_cpus=args.num_cpus, include_dashboard=False)
+    init_ray(num_cpus=args.num_cpus)
     try:
         if args.resume:
             tuner = restore_tuner(experiment, cfg, num_env_runners=args.num_env_runners)

@@ -20,7 +20,7 @@ import mpev2
 import yaml
 
 from rllib_ff.configs import METHODS, load_defaults
-from rllib_ff.experiment import build_config, run
+from rllib_ff.experiment import build_config, init_ray, run
 
 
 def parse_sets(items: list[str]) -> dict:
@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     config = build_config(
         args.env, args.method, seed=args.seed, overrides=parse_sets(args.set), num_env_runners=args.num_env_runners
     )
-    ray.init(num_cpus=max(2, args.num_env_runners + 1), include_dashboard=False, ignore_reinit_error=True)
+    init_ray(num_cpus=max(2, args.num_env_runners + 1))  # or the cluster at RAY_ADDRESS
     try:
         _, rows = run(config, total_env_steps=steps, test_interval=interval, out_dir=args.out)
     finally:

@@ -20,11 +20,13 @@ def test_quickstart_tiny_budget(tmp_path, capsys):
     out = tmp_path / "qs"
     assert mod.main(["--steps", "800", "--episodes", "2", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "in_domain" in printed and "ood1" in printed and "ood2" in printed and "qmix_mlp" in printed
+    assert "in_domain" in printed and "ood1" in printed and "ood2" in printed
+    assert "qmix_mlp" in printed and "ff_mlp" in printed
     results = json.loads((out / "results.json").read_text())
-    assert set(results["qmix_mlp"]) == {"in_domain", "ood1", "ood2"}
-    assert all(len(r["team_returns"]) == 2 for r in results["qmix_mlp"].values())
-    with Image.open(out / "spread_qmix_mlp_ood2.gif") as im:
+    for method in ("qmix_mlp", "ff_mlp"):
+        assert set(results[method]) == {"in_domain", "ood1", "ood2"}
+        assert all(len(r["team_returns"]) == 2 for r in results[method].values())
+    with Image.open(out / "spread_ff_mlp_ood2.gif") as im:
         assert im.n_frames == 101
     with pytest.raises(SystemExit):
         mod.main(["--methods", "nope"])
