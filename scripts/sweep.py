@@ -35,7 +35,7 @@ from rllib_ff.sweep import make_tuner, restore_tuner, smoke_config, summarize
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("config", help="sweep config, e.g. tune_configs/spread/ff_mlp.yaml")
-    p.add_argument("--smoke", action="store_true", help="tiny budget and 2 trials: checks the pipeline")
+    p.add_argument("--smoke", action="store_true", help="tiny budget and model, same search space: checks the pipeline")
     p.add_argument("--resume", action="store_true", help="continue the interrupted sweep in <storage>/<name>")
     p.add_argument("--storage", default="results/sweeps", help="experiment storage directory (or URI)")
     p.add_argument("--name", default=None, help="experiment name (default <env>_<method>[_smoke])")
