@@ -18,7 +18,11 @@ A trial (:func:`qmix_trial`):
 Resources: one trial = the trial process (learner, 1 CPU) + ``num_env_runners`` env runners
 (1 CPU each), requested as one placement group, so on a Ray cluster (``RAY_ADDRESS``) Tune runs as
 many trials at once as the nodes fit and places them on any node. Failures are retried
-(``FailureConfig(max_failures=...)``) from the trial's latest checkpoint. Logs: Tune's CSV
+(``FailureConfig(max_failures=...)``) from the trial's latest checkpoint. Resuming (``--resume``)
+keeps the trials Tune's saved experiment state records as finished and continues the others from
+the checkpoint recorded there; Tune saves that state at least every 10 s and after every
+``num_to_keep`` (2) checkpoints of a trial, so a driver killed between two saves redoes at most
+the intervals reported since the last save. Logs: Tune's CSV
 (``progress.csv``), JSON and TensorBoard files per trial under ``<storage>/<name>/``.
 """
 

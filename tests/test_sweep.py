@@ -1,8 +1,9 @@
 """``scripts/sweep.py`` end to end, as a user runs it (subprocesses, real Ray Tune, tiny budgets).
 
-- A sweep whose driver is SIGKILLed mid-run and then resumed with ``--resume`` finishes with
-  every trial terminated; the trial that had finished before the kill is kept as it was (no new
-  reports) and no trial starts over from scratch (each trial's reported env steps never go back).
+- A sweep whose driver is SIGKILLed mid-run (once Tune's saved state holds a finished trial and a
+  running one with a checkpoint) and then resumed with ``--resume`` finishes with every trial
+  terminated; the finished trial is kept as it was (its checkpoints untouched), the interrupted
+  one continues from its checkpoint, and every trial reports each interval exactly once.
 - On a two-node local ``ray.cluster_utils.Cluster`` (``RAY_ADDRESS``), two concurrent trials run
   on both nodes.
 - A bad config is refused with a message naming the file and the field.
@@ -25,16 +26,18 @@ from rllib_ff.sweep import ENV_STEPS, NODE_ID, SMOKE_FIXED
 
 ROOT = Path(__file__).resolve().parents[1]
 BUDGET = {"total_env_steps": 800, "test_interval": 400, "test_episodes": 2}
+#: Five reports per trial: long enough for Tune to save its state while a trial runs.
+LONG_BUDGET = {"total_env_steps": 2000, "test_interval": 400, "test_episodes": 2}
 
 
-def write_config(path: Path, lrs: list[float]) -> Path:
+def write_config(path: Path, lrs: list[float], *, budget: dict = BUDGET) -> Path:
     cfg = {
         "env": "spread",
         "method": "qmix_mlp",
         "num_samples": 1,
         "metric": "eval_team_return_mean",
         "mode": "max",
-        "budget": BUDGET,
+        "budget": budget,
         "search_space": {"lr": {"grid": lrs}},
         "fixed": SMOKE_FIXED,
     }
@@ -64,8 +67,28 @@ def trials(experiment: Path) -> dict[str, list[dict]]:
     return {p.name: reports(p) for p in sorted(experiment.iterdir()) if p.is_dir() and p.name.startswith("qmix_trial")}
 
 
+def experiment_state(experiment: Path) -> dict[str, tuple[str, int]]:
+    """Trial id -> (status, env steps of its last result) as Tune's latest saved experiment state says."""
+    files = sorted(experiment.glob("experiment_state-*.json"))
+    if not files:
+        return {}
+    try:
+        data = json.loads(files[-1].read_text())
+    except json.JSONDecodeError:  # being rewritten right now
+        return {}
+    out = {}
+    for trial_json, meta_json in data["trial_data"]:
+        trial, meta = json.loads(trial_json), json.loads(meta_json)
+        out[trial["trial_id"]] = (trial["status"], (meta.get("last_result") or {}).get(ENV_STEPS, 0))
+    return out
+
+
+def checkpoints(trial_dir: Path) -> dict[str, float]:
+    return {p.name: p.stat().st_mtime for p in trial_dir.glob("checkpoint_*")}
+
+
 def test_sweep_killed_and_resumed_keeps_finished_trials(tmp_path: Path) -> None:
-    config = write_config(tmp_path / "sweep.yaml", [3e-4, 5e-4, 1e-3])
+    config = write_config(tmp_path / "sweep.yaml", [3e-4, 5e-4, 1e-3], budget=LONG_BUDGET)
     storage, name = tmp_path / "storage", "killme"
     experiment = storage / name
     log = open(tmp_path / "first.log", "w")
@@ -73,17 +96,18 @@ def test_sweep_killed_and_resumed_keeps_finished_trials(tmp_path: Path) -> None:
     proc = subprocess.Popen(
         cmd, cwd=ROOT, env=sweep_env(), stdout=log, stderr=subprocess.STDOUT, start_new_session=True
     )
-    deadline = time.time() + 300
+    deadline = time.time() + 400
     try:
-        while True:  # kill once one trial has finished and the next has reported (and checkpointed)
-            state = trials(experiment)
-            done = [t for t, r in state.items() if r and r[-1][ENV_STEPS] >= BUDGET["total_env_steps"]]
-            started = [t for t, r in state.items() if r and t not in done]
-            if done and started:
+        # Kill once Tune's saved state has a finished trial and a running one with a checkpoint.
+        while True:
+            state = experiment_state(experiment)
+            done = [t for t, (status, _) in state.items() if status == "TERMINATED"]
+            running = [t for t, (status, steps) in state.items() if status == "RUNNING" and steps > 0]
+            if done and running:
                 break
             assert proc.poll() is None, (tmp_path / "first.log").read_text()[-3000:]
             assert time.time() < deadline, "sweep did not get far enough in time"
-            time.sleep(0.5)
+            time.sleep(0.2)
         os.kill(proc.pid, signal.SIGKILL)  # the driver only ...
         proc.wait()
     finally:
@@ -92,9 +116,8 @@ def test_sweep_killed_and_resumed_keeps_finished_trials(tmp_path: Path) -> None:
             os.killpg(proc.pid, signal.SIGKILL)  # ... then whatever Ray processes it left behind
         except ProcessLookupError:
             pass
-    finished_before = {t: state[t] for t in done}
-    time.sleep(2.0)
-    before_resume = trials(experiment)
+    dirs = {t: next(experiment.glob(f"qmix_trial_{t}_*")) for t in state}
+    finished_checkpoints = {t: checkpoints(dirs[t]) for t in done}
 
     out = subprocess.run(
         [*cmd, "--resume"], cwd=ROOT, env=sweep_env(), capture_output=True, text=True, timeout=400, check=False
@@ -102,14 +125,16 @@ def test_sweep_killed_and_resumed_keeps_finished_trials(tmp_path: Path) -> None:
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     after = trials(experiment)
     assert len(after) == 3
+    final = experiment_state(experiment)
+    assert {status for status, _ in final.values()} == {"TERMINATED"}
     for t, rows in after.items():
         steps = [r[ENV_STEPS] for r in rows]
-        assert steps[-1] >= BUDGET["total_env_steps"], (t, steps)
-        assert steps == sorted(steps), f"{t} started over: {steps}"
-        assert steps.count(steps[0]) == 1, f"{t} ran its first interval twice: {steps}"
-    for t, rows in finished_before.items():
-        assert after[t] == before_resume[t], f"finished trial {t} was run again"
-        assert len(after[t]) == len(rows)
+        assert steps[-1] >= LONG_BUDGET["total_env_steps"], (t, steps)
+        # Every interval reported exactly once: the interrupted trial continued from its checkpoint
+        # (from scratch, it would report the first intervals again) and nothing ran twice.
+        assert steps == sorted(set(steps)), f"{t} repeated work: {steps}"
+    for t, ckpts in finished_checkpoints.items():
+        assert checkpoints(dirs[t]) == ckpts, f"finished trial {t} was run again"
     summary = json.loads((experiment / "summary.json").read_text())
     assert len(summary["trials"]) == 3 and not any(r["error"] for r in summary["trials"])
     for trial in after:  # Tune's CSV and TensorBoard logs per trial
