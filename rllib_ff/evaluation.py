@@ -108,16 +108,14 @@ def checkpoint_env(checkpoint: str | os.PathLike) -> tuple[Any, dict[str, Any]] 
     return config.get("env"), dict(config.get("env_config") or {})
 
 
-def flicker_fusion_transform(checkpoint: str | os.PathLike, module: RLModule, env: str) -> ObsTransform | None:
-    """FlickerFusion's evaluation dropout if the checkpoint was trained with it, else None."""
+def dropout_layout(checkpoint: str | os.PathLike, module: RLModule, env: str) -> tuple[list[int], list[int]]:
+    """``(type_caps, n_train)`` EntityDropout uses for ``module``: the checkpoint's FlickerFusion
+    ``n_train`` if it set one, else the module's, else MPEv2 ``env``'s in-domain maximum."""
     import mpev2
 
-    from rllib_ff.connectors import entity_dropout_obs_transform
     from rllib_ff.contract import resolve_n_train
 
     ff = (checkpoint_config(checkpoint) or {}).get("flicker_fusion_config") or {}
-    if not ff.get("enabled"):
-        return None
     caps = list(module.model_config["type_caps"])
     if ff.get("n_train") is None:
         n_train = module.model_config.get("n_train") or resolve_n_train(
@@ -125,7 +123,18 @@ def flicker_fusion_transform(checkpoint: str | os.PathLike, module: RLModule, en
         )
     else:
         n_train = resolve_n_train(ff["n_train"], caps, mpev2.ENTITY_TYPES[env])
-    return entity_dropout_obs_transform(caps, list(n_train), ff.get("mode", "domain_aware"), explore=False)
+    return caps, list(n_train)
+
+
+def flicker_fusion_transform(checkpoint: str | os.PathLike, module: RLModule, env: str) -> ObsTransform | None:
+    """FlickerFusion's evaluation dropout if the checkpoint was trained with it, else None."""
+    from rllib_ff.connectors import entity_dropout_obs_transform
+
+    ff = (checkpoint_config(checkpoint) or {}).get("flicker_fusion_config") or {}
+    if not ff.get("enabled"):
+        return None
+    caps, n_train = dropout_layout(checkpoint, module, env)
+    return entity_dropout_obs_transform(caps, n_train, ff.get("mode", "domain_aware"), explore=False)
 
 
 def count_parameters(module: RLModule) -> int:

@@ -5,10 +5,13 @@
 
 Each domain runs ``--episodes`` episodes with ``rllib_ff.evaluate`` (the agent RLModule alone,
 the evaluation entry window, episode ``i`` reset with seed ``seed + i``). Prints one row per
-domain (team return mean +- std, min, max, episodes) and writes ``--out`` atomically (temp
-file + rename) as JSON::
+domain (team return mean +- std, min, max, episodes, parameters) and writes ``--out`` atomically
+(temp file + rename) as JSON. ``--dropout`` (default ``auto``: FlickerFusion checkpoints get their
+evaluation-time dropout, others none) overrides the entity dropout in front of the agent network
+for analysis: ``none``, ``domain_aware`` / ``uniform`` (that evaluation rule, for any checkpoint)
+or ``train`` (the training-time draw of paper Algorithm 1)::
 
-    {"checkpoint": ..., "env": ..., "episodes": ..., "seed": ...,
+    {"checkpoint": ..., "env": ..., "episodes": ..., "seed": ..., "dropout": ...,
      "results": {<domain>: {"team_return_mean": ..., "team_return_std": ..., "team_return_min": ...,
                             "team_return_max": ..., "episodes": ..., "team_returns": [...], ...}}}
 """
@@ -20,14 +23,16 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import mpev2
 
-from rllib_ff.evaluation import EvalResult, agent_module_path, evaluate
+from rllib_ff.evaluation import EvalResult, agent_module_path, dropout_layout, evaluate, load_agent_module
 from rllib_ff.experiment import atomic_write_text
 
+DROPOUT_CHOICES = ("auto", "none", "domain_aware", "uniform", "train")
 HEADER = ("domain", "team return mean +- std", "min", "max", "episodes", "parameters")
 
 
@@ -42,6 +47,20 @@ def parse_domains(value: str) -> list[str]:
     if len(set(domains)) != len(domains):
         raise argparse.ArgumentTypeError(f"domain listed twice in {value!r}")
     return domains
+
+
+def dropout_transform(checkpoint: str, env: str, dropout: str) -> Any:
+    """The ``obs_transform`` for ``--dropout`` (None = ``evaluate``'s default, or no transform)."""
+    if dropout == "auto":
+        return None
+    if dropout == "none":
+        return lambda obs, rng: obs
+    from rllib_ff.connectors import entity_dropout_obs_transform
+
+    caps, n_train = dropout_layout(checkpoint, load_agent_module(checkpoint), env)
+    if dropout == "train":
+        return entity_dropout_obs_transform(caps, n_train, "domain_aware", explore=True)
+    return entity_dropout_obs_transform(caps, n_train, dropout, explore=False)
 
 
 def positive_int(value: str) -> int:
@@ -85,14 +104,27 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=positive_int, default=15, help="episodes per domain")
     p.add_argument("--seed", type=int, default=0, help="episode i of every domain is reset with seed + i")
     p.add_argument("--out", default=None, help="JSON file to write (optional)")
+    p.add_argument(
+        "--dropout",
+        choices=DROPOUT_CHOICES,
+        default="auto",
+        help="entity dropout before the agent network: auto = FlickerFusion's evaluation dropout for FF "
+        "checkpoints, none otherwise; none; domain_aware / uniform = that evaluation dropout for any "
+        "checkpoint; train = the training-time draw (paper Algorithm 1), for analysis",
+    )
     args = p.parse_args(argv)
     try:
         agent_module_path(args.checkpoint)
     except FileNotFoundError as e:
         p.error(f"--checkpoint: {e}")
 
-    results = [evaluate(args.checkpoint, args.env, d, episodes=args.episodes, seed=args.seed) for d in args.domains]
-    print(f"{args.env}: greedy team return over {args.episodes} episodes per domain (seed {args.seed})")
+    transform = dropout_transform(args.checkpoint, args.env, args.dropout)
+    results = [
+        evaluate(args.checkpoint, args.env, d, episodes=args.episodes, seed=args.seed, obs_transform=transform)
+        for d in args.domains
+    ]
+    dropout = "" if args.dropout == "auto" else f", dropout {args.dropout}"
+    print(f"{args.env}: greedy team return over {args.episodes} episodes per domain (seed {args.seed}{dropout})")
     print(format_table(results))
     if args.out is not None:
         data = {
@@ -100,6 +132,7 @@ def main(argv: list[str] | None = None) -> int:
             "env": args.env,
             "episodes": args.episodes,
             "seed": args.seed,
+            "dropout": args.dropout,
             "results": {r.domain: r.summary() for r in results},
         }
         atomic_write_text(Path(args.out), json.dumps(data, indent=2) + "\n")

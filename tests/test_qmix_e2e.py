@@ -403,3 +403,23 @@ def test_render_script_renders_trained_team(spread_run: dict[str, Any], tmp_path
     assert frames.shape[0] == spread_t_max + 1 and frames.shape[-1] == 3  # reset frame + one per step
     assert frames.std() > 0
     assert [p.name for p in tmp_path.iterdir()] == [out.name]  # written atomically: no temp file left
+
+
+@pytest.mark.slow
+def test_evaluate_script_dropout_choices(spread_run: dict[str, Any], evaluate_script: Any, tmp_path: Path) -> None:
+    """``--dropout``: ``none`` equals the default for a plain QMIX checkpoint; the others run and are recorded."""
+    base = ["--checkpoint", str(spread_run["path"]), "--env", SPREAD, "--domains", "in_domain,ood1"]
+    base += ["--episodes", str(EVAL_EPISODES), "--seed", str(EVAL_SEED)]
+    results = {}
+    for dropout in ("auto", "none", "domain_aware", "train"):
+        out = tmp_path / f"{dropout}.json"
+        assert evaluate_script.main([*base, "--dropout", dropout, "--out", str(out)]) == 0
+        data = json.loads(out.read_text())
+        assert data["dropout"] == dropout
+        results[dropout] = {d: r["team_returns"] for d, r in data["results"].items()}
+    assert results["none"] == results["auto"]
+    assert results["auto"]["in_domain"] == spread_run["returns"]
+    # In-domain nothing exceeds N_train, so the domain-aware rule drops nothing.
+    assert results["domain_aware"]["in_domain"] == results["none"]["in_domain"]
+    with pytest.raises(SystemExit):
+        evaluate_script.main([*base, "--dropout", "sometimes"])
