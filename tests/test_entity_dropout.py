@@ -232,3 +232,42 @@ def test_connector_on_mpev2_episode_holds_dropped_view():
         np.testing.assert_array_equal(o["entities"][0], original[a]["entities"][0])  # itself kept
         for key in ("state", "state_mask", "entity_type", "last_action"):
             np.testing.assert_array_equal(o[key], original[a][key])
+
+
+def test_connector_drops_each_new_observation_once_with_entering_and_leaving_agents():
+    """Over a real episode with agents entering and leaving: at every call the piece rewrites exactly
+    the agents with a new observation (those that just stepped, including one that just left),
+    never an observation it already dropped, so a left agent's final view is dropped once."""
+    import mpev2
+    from ray.rllib.env.multi_agent_episode import MultiAgentEpisode
+
+    dom = mpev2.Domain("churn", init={"agent": 4, "target": 4}, intra={"agent": 2}, leave={"agent": 2})
+    env = mpev2.MPEv2Env({"env": "spread", "domain": dom, "evaluation": True})
+    connector = EntityDropout(type_caps=CAPS, n_train=N_TRAIN, seed=0)
+    entered = left = 0
+    for seed in range(3):
+        obs, infos = env.reset(seed=seed)
+        episode = MultiAgentEpisode()
+        episode.add_env_reset(observations=obs, infos=infos)
+        while True:
+            stepped = set(obs)
+            before = {a: id(sa.get_observations(-1)) for a, sa in episode.agent_episodes.items()}
+            connector(rl_module=None, batch={}, episodes=[episode], explore=True, shared_data={})
+            after = {a: sa.get_observations(-1) for a, sa in episode.agent_episodes.items()}
+            assert {a for a in after if id(after[a]) != before[a]} == stepped
+            for a in stepped:  # what the episode holds is a dropout of what the env gave
+                assert after[a]["entity_mask"].sum() <= obs[a]["entity_mask"].sum()
+                assert after[a]["entity_mask"][0] == 1
+            # A second call without a new env step changes nothing.
+            connector(rl_module=None, batch={}, episodes=[episode], explore=True, shared_data={})
+            assert all(sa.get_observations(-1) is after[a] for a, sa in episode.agent_episodes.items())
+            if episode.is_done:
+                break
+            actions = {a: 1 for a in episode.get_agents_to_act()}
+            obs, rewards, terms, truncs, infos = env.step(actions)
+            entered += len(set(obs) - set(episode.agent_episodes))
+            left += sum(bool(v) for k, v in terms.items() if k != "__all__" and not truncs.get(k))
+            episode.add_env_step(
+                observations=obs, actions=actions, rewards=rewards, infos=infos, terminateds=terms, truncateds=truncs
+            )
+    assert entered > 0 and left > 0

@@ -90,7 +90,9 @@ def _drop(
     droppable = present & layout.not_self
     n_droppable = np.add.reduceat(droppable, layout.block_starts, axis=1)  # [B, L]
     if sampled:
-        n_drop = rng.integers(0, n_droppable + 1)  # uniform over 0..n_droppable, per row and type
+        # Uniform over 0..n_droppable, per row and type (floor(u * (n + 1)), u in [0, 1): cheaper than
+        # rng.integers with an array of bounds).
+        n_drop = (rng.random(n_droppable.shape) * (n_droppable + 1)).astype(np.int64)
     else:
         n_present = np.add.reduceat(present, layout.block_starts, axis=1)
         n_drop = np.clip(n_present - layout.n_train, 0, n_droppable)
@@ -198,6 +200,8 @@ class EntityDropout(ConnectorV2):
         self.n_train = tuple(int(n) for n in self._layout.n_train)
         self.mode = mode
         self._rng = np.random.default_rng(seed)
+        #: (episode id, agent id) -> id() of the observation this piece last wrote back there.
+        self._written: dict[tuple[Any, Any], int] = {}
 
     def __call__(
         self,
@@ -210,18 +214,25 @@ class EntityDropout(ConnectorV2):
         metrics: Any = None,
         **kwargs: Any,
     ) -> Any:
-        # The agents that just stepped are exactly the keys of the episode's latest multi-agent
-        # observation; one lookup per episode (RLlib's single_agent_episode_iterator would do the
-        # same lookup and then a second, per agent, for the observation itself).
-        agent_episodes, observations = [], []
+        # Which agents have an observation this piece has not yet seen: each agent episode's latest
+        # observation, unless it is the very object this piece wrote back at an earlier call (the
+        # agent did not step since, e.g. it left). Cheaper than RLlib's env-step lookup
+        # (``MultiAgentEpisode.get_observations(-1)``), and a left agent's final observation is
+        # dropped once, not again at every later step.
+        seen: dict[tuple[Any, Any], int] = {}
+        agent_episodes, observations, keys = [], [], []
         for episode in episodes:
-            if isinstance(episode, SingleAgentEpisode):
-                agent_episodes.append(episode)
-                observations.append(episode.get_observations(-1))
-                continue
-            for agent_id, obs in episode.get_observations(-1).items():
-                agent_episodes.append(episode.agent_episodes[agent_id])
+            pairs = [(None, episode)] if isinstance(episode, SingleAgentEpisode) else episode.agent_episodes.items()
+            for agent_id, sa in pairs:
+                obs = sa.get_observations(-1)
+                key = (episode.id_, agent_id)
+                if self._written.get(key) == id(obs):
+                    seen[key] = id(obs)
+                    continue
+                agent_episodes.append(sa)
                 observations.append(obs)
+                keys.append(key)
+        self._written = seen  # only the current episodes: finished ones drop out here
         if not agent_episodes:
             return batch
         ent, mask = _drop(
@@ -231,7 +242,10 @@ class EntityDropout(ConnectorV2):
             sampled=self.mode == "uniform" or explore is None or bool(explore),
             rng=self._rng,
         )
-        for i, (sa, obs) in enumerate(zip(agent_episodes, observations)):
-            sa.set_observations(new_data={**obs, ENTITIES: ent[i], ENTITY_MASK: mask[i]}, at_indices=-1)
+        for i, (sa, obs, key) in enumerate(zip(agent_episodes, observations, keys)):
+            new = {**obs, ENTITIES: ent[i], ENTITY_MASK: mask[i]}
+            sa.set_observations(new_data=new, at_indices=-1)
+            # The episode holds ``new`` from now on, so no other object can have its id meanwhile.
+            seen[key] = id(new)
         # RLlib's default pieces build the OBS column from the episodes' (now dropped) observations.
         return batch
