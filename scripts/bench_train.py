@@ -39,8 +39,14 @@ runner with 8 envs, batches of 32 episodes, 1 update per iteration), on
   ``foreach_env_runner``), in MiB, plus their total; and the replay's size now and extrapolated
   to its capacity.
 
+- **FlickerFusion's overhead**: for ``ff_*`` methods, the extra wall time per env step against
+  the backbone (``qmix_*``), end-to-end and sampling-only, and the time spent inside the
+  ``EntityDropout`` piece on the runner as a share of the runner's ``sample`` time (measured
+  directly, so it does not depend on run-to-run noise). ``--repeats N`` runs the methods ``N`` times
+  in rotation and reports medians (and each repeat's overhead): single windows vary by a few %.
+
 Usage: ``.venv/bin/python scripts/bench_train.py [--seconds 60] [--warmup-iters 5]
-[--methods qmix_mlp qmix_attention] [--quick]``. Use an otherwise idle machine: the header
+[--methods qmix_mlp qmix_attention] [--repeats 1] [--quick]``. Use an otherwise idle machine: the header
 prints the load average at the start.
 """
 
@@ -86,6 +92,8 @@ PHASES = (SAMPLING, REPLAY, LEARNER, SYNC, STATE_SYNC)
 # Env-runner-side work, timed on the runner: RLlib's sample(), episode -> arrays, get_metrics().
 R_SAMPLE, R_CONVERT, R_METRICS = "sample", "episode->arrays", "get_metrics"
 RUNNER_PHASES = (R_SAMPLE, R_CONVERT, R_METRICS)
+#: FlickerFusion's connector piece, timed on the runner (part of ``sample``, not added to the busy time).
+R_DROPOUT = "EntityDropout"
 RUNNER_STATS = "_bench_train_stats"
 
 
@@ -130,8 +138,9 @@ def runner_instrument(runner: Any) -> bool:
     import time as _time
 
     import rllib_ff.qmix.qmix as qmix_module
+    from rllib_ff.connectors import EntityDropout
 
-    stats = {name: [0.0, 0] for name in (R_SAMPLE, R_CONVERT, R_METRICS)}
+    stats = {name: [0.0, 0] for name in (R_SAMPLE, R_CONVERT, R_METRICS, R_DROPOUT)}
     setattr(runner, RUNNER_STATS, stats)
 
     def timed(name: str, fn: Any) -> Any:
@@ -148,6 +157,10 @@ def runner_instrument(runner: Any) -> bool:
 
     runner.sample = timed(R_SAMPLE, runner.sample)
     runner.get_metrics = timed(R_METRICS, runner.get_metrics)
+    # The pipeline calls its pieces as ``piece(...)``, which looks ``__call__`` up on the class: time
+    # the class's method in this (the runner's) process.
+    if not hasattr(EntityDropout.__call__, "__wrapped__"):
+        EntityDropout.__call__ = timed(R_DROPOUT, EntityDropout.__call__)
     convert = getattr(qmix_module, "episode_to_arrays", None)
     if convert is None:
         return False
@@ -213,6 +226,7 @@ class Result:
     target_updates: int = 0
     phase_s: dict[str, float] = field(default_factory=dict)
     runner_s: dict[str, float] = field(default_factory=dict)
+    dropout_s: float = 0.0  # in the EntityDropout piece on the runner, within the window (part of sample)
     timers: dict[str, float] = field(default_factory=dict)
     sample_steps: int = 0
     sample_wall_s: float = 0.0
@@ -253,6 +267,10 @@ class Result:
     def runner_ms(self) -> dict[str, float]:
         n = max(self.iters, 1)
         return {p: 1e3 * self.runner_s[p] / n for p in RUNNER_PHASES if p in self.runner_s}
+
+    @property
+    def dropout_ms(self) -> float:
+        return 1e3 * self.dropout_s / max(self.iters, 1)
 
     @property
     def driver_busy_ms(self) -> float:
@@ -361,6 +379,7 @@ def bench_method(method: str, baseline: str | None, *, seconds: float, warmup_it
         # The runner's work for the window's iterations (this call queues behind a sample still in flight).
         runner1 = on_runner(algo, runner_stats)
         res.runner_s = {k: runner1[k][0] - runner0[k][0] for k in runner1}
+        res.dropout_s = res.runner_s.pop(R_DROPOUT, 0.0)
         if not timed_conversion:
             res.runner_s.pop(R_CONVERT, None)
         res.runner_rss_e2e_mib = on_runner(algo, runner_peak_rss_mib)
@@ -411,6 +430,12 @@ def report_method(r: Result, log: Callable) -> None:
     log(f"per iteration {m} ({r.steps_per_iter:.0f} env steps), mean ms over the window:")
     log(f"  driver (algo.train()) {total:.0f} = {fmt_ms(r.driver_ms)}")
     log(f"  env runner busy {r.runner_busy_ms:.0f} = {fmt_ms(r.runner_ms)}; idle {total - r.runner_busy_ms:.0f}")
+    if r.dropout_s > 0:
+        sample_ms = r.runner_ms.get(R_SAMPLE, 0.0)
+        log(
+            f"  of the runner's sample: {R_DROPOUT} (FlickerFusion) {r.dropout_ms:.1f} ms "
+            f"= {100 * r.dropout_ms / max(sample_ms, 1e-9):.1f}% of sample"
+        )
     log(
         f"  driver work without waits {r.driver_busy_ms:.0f}; with perfect overlap at best "
         f"~{r.bound_rate:,.0f} env steps/s (estimate: steps / max(driver work, runner work))"
@@ -436,26 +461,55 @@ def overhead_pct(base_rate: float, rate: float) -> float:
     return 100.0 * (base_rate / rate - 1.0) if rate > 0 else float("inf")
 
 
+def median_result(results: Sequence[Result]) -> Result:
+    """The repeat with the median end-to-end rate (one method's repeats)."""
+    ordered = sorted(results, key=lambda r: r.rate)
+    return ordered[(len(ordered) - 1) // 2]
+
+
+def median(values: Sequence[float]) -> float:
+    ordered = sorted(values)
+    mid = len(ordered) // 2
+    return ordered[mid] if len(ordered) % 2 else 0.5 * (ordered[mid - 1] + ordered[mid])
+
+
 def report_summary(results: Sequence[Result], log: Callable) -> None:
+    """One row per method (the median over repeats), FF overheads, targets."""
+    by_method: dict[str, list[Result]] = {}
+    for r in results:
+        by_method.setdefault(r.method, []).append(r)
+    repeats = max(len(v) for v in by_method.values())
     log("")
+    if repeats > 1:
+        log(f"medians over {repeats} repeats (methods run in rotation, each on a fresh algorithm):")
     log(f"{'method':<18}{'end-to-end':>12}{'sampling-only':>15}{'ratio':>7}{'updates':>9}{'peak RSS MiB':>14}")
-    for r in results:
-        rss = f"{r.driver_rss_mib + r.runner_rss_mib:,.0f}"
-        log(f"{r.method:<18}{r.rate:>12,.0f}{r.sample_rate:>15,.0f}{r.ratio:>7.2f}{r.updates:>9}{rss:>14}")
-    by_name = {r.method: r for r in results}
-    for r in results:
-        base = by_name.get(r.baseline or "")
-        if base is not None:
-            log(
-                f"overhead {r.method} vs {base.method} (wall time per env step): "
-                f"{overhead_pct(base.rate, r.rate):+.1f}% end-to-end, "
-                f"{overhead_pct(base.sample_rate, r.sample_rate):+.1f}% sampling-only"
-            )
-    for r in results:
+    rows = {}
+    for method, rs in by_method.items():
+        rate, sample_rate = median([r.rate for r in rs]), median([r.sample_rate for r in rs])
+        rep = median_result(rs)
+        rows[method] = (rate, sample_rate, rs)
+        rss = f"{rep.driver_rss_mib + rep.runner_rss_mib:,.0f}"
+        ratio = rate / sample_rate if sample_rate > 0 else 0.0
+        log(f"{method:<18}{rate:>12,.0f}{sample_rate:>15,.0f}{ratio:>7.2f}{rep.updates:>9}{rss:>14}")
+    for method, (rate, sample_rate, rs) in rows.items():
+        base = rows.get(rs[0].baseline or "")
+        if base is None:
+            continue
+        line = (
+            f"overhead {method} vs {rs[0].baseline} (wall time per env step): "
+            f"{overhead_pct(base[0], rate):+.1f}% end-to-end, {overhead_pct(base[1], sample_rate):+.1f}% sampling-only"
+        )
+        if repeats > 1:
+            per = [overhead_pct(b.rate, r.rate) for b, r in zip(base[2], rs)]
+            line += " (per repeat, end-to-end: " + ", ".join(f"{x:+.1f}%" for x in per) + ")"
+        log(line)
+        share = median([100 * r.dropout_s / max(r.runner_s.get(R_SAMPLE, 0.0), 1e-9) for r in rs])
+        log(f"  {R_DROPOUT} itself: {share:.1f}% of the runner's sample time (median; timed on the runner)")
+    for method, (rate, _, _) in rows.items():
         log(
             f"target >= {TARGET:,.0f} env steps/s end-to-end (paper GPU rig: {PAPER_RATE:,.0f}), "
             f"stretch {STRETCH:,.0f}: "
-            f"{r.method} {verdict(r.rate >= TARGET)}; stretch {verdict(r.rate >= STRETCH)}"
+            f"{method} {verdict(rate >= TARGET)}; stretch {verdict(rate >= STRETCH)}"
         )
 
 
@@ -490,11 +544,12 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         "--methods", nargs="+", default=[m for m, _ in METHOD_ROWS], choices=list(METHODS), help="methods to run"
     )
     p.add_argument("--quick", action="store_true", help=f"tiny run: {QUICK_SECONDS:g} s windows")
+    p.add_argument("--repeats", type=int, default=1, help="run the methods this many times in rotation; report medians")
     args = p.parse_args(argv)
     if args.seconds is None:
         args.seconds = QUICK_SECONDS if args.quick else DEFAULT_SECONDS
-    if args.seconds <= 0 or args.warmup_iters < 0:
-        p.error("--seconds must be > 0 and --warmup-iters >= 0")
+    if args.seconds <= 0 or args.warmup_iters < 0 or args.repeats < 1:
+        p.error("--seconds must be > 0, --warmup-iters >= 0 and --repeats >= 1")
     return args
 
 
@@ -519,13 +574,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         ray.init(num_cpus=NUM_CPUS, include_dashboard=False)
     results = []
     try:
-        for method in dict.fromkeys(args.methods):
-            log(f"== {method} ==")
-            results.append(
-                bench_method(
-                    method, baselines.get(method), seconds=args.seconds, warmup_iters=args.warmup_iters, log=log
+        for repeat in range(args.repeats):
+            for method in dict.fromkeys(args.methods):
+                log(f"== {method} ==" + (f" (repeat {repeat + 1}/{args.repeats})" if args.repeats > 1 else ""))
+                results.append(
+                    bench_method(
+                        method, baselines.get(method), seconds=args.seconds, warmup_iters=args.warmup_iters, log=log
+                    )
                 )
-            )
     finally:
         if started:
             ray.shutdown()

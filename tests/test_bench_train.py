@@ -55,3 +55,33 @@ def test_bench_train_prints_throughput_sampling_and_memory(capsys: pytest.Captur
         out,
         re.M,
     ), out
+
+
+def test_summary_reports_medians_and_ff_overhead_per_repeat() -> None:
+    """``--repeats``: the table holds per-method medians; FF's overhead is computed from them."""
+    bench = load_bench_train()
+
+    def result(method: str, baseline: str | None, rate: float, dropout_share: float = 0.0) -> object:
+        r = bench.Result(method, baseline, steps=int(rate * 10), wall_s=10.0, sample_steps=int(rate * 11))
+        r.sample_wall_s = 10.0
+        r.runner_s = {bench.R_SAMPLE: 4.0}
+        r.dropout_s = 4.0 * dropout_share
+        return r
+
+    results = [
+        result("qmix_mlp", None, 1000.0),
+        result("ff_mlp", "qmix_mlp", 900.0, 0.03),
+        result("qmix_mlp", None, 1100.0),
+        result("ff_mlp", "qmix_mlp", 1050.0, 0.02),
+        result("qmix_mlp", None, 1200.0),
+        result("ff_mlp", "qmix_mlp", 1150.0, 0.04),
+    ]
+    lines: list[str] = []
+    bench.report_summary(results, lines.append)
+    text = "\n".join(lines)
+    assert "medians over 3 repeats" in text
+    assert re.search(r"^qmix_mlp\s+1,100\s", text, re.M) and re.search(r"^ff_mlp\s+1,050\s", text, re.M), text
+    # Median rates 1100 vs 1050: +4.8% wall time per env step; per repeat 1000/900, 1100/1050, 1200/1150.
+    assert "overhead ff_mlp vs qmix_mlp (wall time per env step): +4.8% end-to-end" in text
+    assert "(per repeat, end-to-end: +11.1%, +4.8%, +4.3%)" in text
+    assert "EntityDropout itself: 3.0% of the runner's sample time" in text
