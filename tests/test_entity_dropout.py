@@ -175,6 +175,25 @@ def test_training_mode_keeps_at_least_one_own_type_entity(mode):
         assert dropped[i][1] == set(range(n_target + 1))  # Delta in 0..n, can drop every target
 
 
+@pytest.mark.parametrize(("mode", "explore"), [("domain_aware", True), ("uniform", False)])
+def test_training_draw_is_uniform_count_then_uniform_subset(mode, explore):
+    """Algorithm 1's draw, in distribution: Delta ~ Uniform(0..n) droppable rows, then a uniform subset."""
+    n_draws = 24_000
+    ent, mask = make_obs([(4, 3)] * n_draws)  # 3 droppable rows of each type
+    out_e, out_m = run(ent, mask, explore=explore, mode=mode, seed=7)
+    for block in blocks():
+        kept = out_m[:, block].astype(bool)
+        counts = np.bincount(3 - kept.sum(axis=1) + (block.start == 0), minlength=4)[:4]
+        expected = n_draws / 4  # own type: 4 present, itself kept, 3 droppable; other type: 3
+        assert np.all(np.abs(counts - expected) < 5 * np.sqrt(expected)), counts
+        # Given one kept droppable row, each of the 3 is that row equally often (ids in column 0).
+        ids = out_e[:, block, 0]
+        first_kept = ids[:, 1] if block.start == 0 else ids[:, 0]
+        one = kept.sum(axis=1) == (2 if block.start == 0 else 1)
+        _, freq = np.unique(first_kept[one], return_counts=True)
+        assert len(freq) == 3 and np.all(np.abs(freq - one.sum() / 3) < 5 * np.sqrt(one.sum() / 3)), freq
+
+
 def test_argument_validation():
     ent, mask = make_obs([(3, 3)])
     rng = np.random.default_rng(0)

@@ -88,21 +88,26 @@ def _drop(
         return np.zeros_like(entities), np.zeros_like(entity_mask)
     present = entity_mask != 0  # [B, E]
     droppable = present & layout.not_self
-    n_droppable = np.add.reduceat(droppable, layout.block_starts, axis=1)  # [B, L]
-    if sampled:
-        # Uniform over 0..n_droppable, per row and type (floor(u * (n + 1)), u in [0, 1): cheaper than
-        # rng.integers with an array of bounds).
-        n_drop = (rng.random(n_droppable.shape) * (n_droppable + 1)).astype(np.int64)
-    else:
-        n_present = np.add.reduceat(present, layout.block_starts, axis=1)
-        n_drop = np.clip(n_present - layout.n_train, 0, n_droppable)
-    # A uniform subset of n_drop droppable rows per block: those with the n_drop smallest random keys.
-    keys = np.where(droppable, rng.random(present.shape), 2.0) + layout.key_offset
-    order = np.argsort(keys, axis=1)
     batch_rows = np.arange(n_rows)[:, None]  # fancy indexing: cheaper than take/put_along_axis here
-    rank = np.empty_like(order)
-    rank[batch_rows, order] = np.arange(layout.n_rows)
-    drop = droppable & (rank - layout.block_starts[layout.block] < n_drop[:, layout.block])
+    if sampled:
+        # Training draw (Algorithm 1) without sorting: every droppable row gets a key u ~ U(0, 1), each
+        # (row, type) a threshold t ~ U(0, 1), and rows with u < t are dropped. Given t the count is
+        # Binomial(n, t); over t ~ U(0, 1) that is exactly uniform on 0..n (the Beta(1, 1)-binomial), and
+        # given the count the dropped subset is uniform by symmetry: Delta ~ Uniform(0..n), then a
+        # uniform subset of that size, as the paper samples it.
+        u = rng.random((n_rows, layout.n_rows + len(layout.type_caps)))
+        drop = droppable & (u[:, : layout.n_rows] < u[:, layout.n_rows :][:, layout.block])
+    else:
+        # Domain-aware count: exactly max(0, n_l - n_train[l]) droppable rows, the ones with the smallest
+        # random keys. Keys are offset per block so one argsort ranks every block's rows separately.
+        n_droppable = np.add.reduceat(droppable, layout.block_starts, axis=1)  # [B, L]
+        n_present = np.add.reduceat(present, layout.block_starts, axis=1)
+        n_drop = np.minimum(np.maximum(n_present - layout.n_train, 0), n_droppable)
+        keys = np.where(droppable, rng.random(present.shape), 2.0) + layout.key_offset
+        order = np.argsort(keys, axis=1)
+        # Sorted position j lies in its row's block at pos_in_block[j]: the first n_drop are dropped.
+        drop = np.empty_like(present)
+        drop[batch_rows, order] = layout.pos_in_block < n_drop[:, layout.block]
     keep = present & ~drop
     # Pack every block's kept rows first, in their original order (stable sort on block, then "not kept").
     src = np.argsort(layout.pack_offset + ~keep, axis=1, kind="stable")
