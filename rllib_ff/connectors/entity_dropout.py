@@ -17,7 +17,9 @@ the number of present rows in the type-``l`` block of that agent's observation, 
   always remains; the own-type count is drawn uniformly over the allowed values, not clipped).
   ``n_l`` is the count the agent observes, which equals the episode's in-domain composition
   ``N_hat`` of Algorithm 1 when every entity is visible. Then ``Delta_l`` uniformly chosen
-  droppable rows are dropped.
+  droppable rows are dropped. (Sampled without sorting: a droppable row is dropped iff its
+  ``U(0, 1)`` key is below a ``U(0, 1)`` threshold drawn per agent and type, which gives exactly this
+  distribution; see :func:`_drop`.)
 - ``mode="uniform"`` (the "without DA" ablation): the training draw above at evaluation too.
 
 Output: per type block the kept rows are packed, in their original order, into the first rows of
