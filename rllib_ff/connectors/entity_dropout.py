@@ -35,12 +35,11 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
+from mpev2 import Keys
 from ray.rllib.connectors.connector_v2 import ConnectorV2
 from ray.rllib.env.single_agent_episode import SingleAgentEpisode
 
 MODES = ("domain_aware", "uniform")
-ENTITIES = "entities"
-ENTITY_MASK = "entity_mask"
 
 
 def _check_layout(type_caps: Sequence[int], n_train: Sequence[int], mode: str) -> tuple[tuple[int, ...], np.ndarray]:
@@ -63,8 +62,9 @@ def _check_layout(type_caps: Sequence[int], n_train: Sequence[int], mode: str) -
 class DropoutLayout:
     """Per-row lookup tables for a validated ``(type_caps, n_train, mode)``, built once.
 
-    The kernel works on all type blocks at once: a row's block index ``block`` orders a composite
-    sort key ahead of the random key, so one ``argsort`` ranks droppable rows inside every block.
+    The kernel works on all type blocks at once: for the domain-aware count a row's block index
+    orders a composite sort key ahead of the random key, so one ``argsort`` ranks droppable rows
+    inside every block; packing sorts on (block, not kept) the same way.
     """
 
     def __init__(self, type_caps: Sequence[int], n_train: Sequence[int], mode: str = "domain_aware") -> None:
@@ -79,6 +79,11 @@ class DropoutLayout:
         # Sort-key offsets: block l's keys lie in [3l, 3l + 2], droppable rows' in [3l, 3l + 1).
         self.key_offset = 3.0 * self.block
         self.pack_offset = 2 * self.block
+
+    def sampled(self, explore: bool | None) -> bool:
+        """Whether a call draws counts (Algorithm 1, or the "uniform" ablation) rather than using
+        the domain-aware count; ``explore=None`` counts as training (RLlib's default)."""
+        return self.mode == "uniform" or explore is None or bool(explore)
 
 
 def _drop(
@@ -157,7 +162,7 @@ def drop_entities(
         raise ValueError(
             f"sum(type_caps) = {layout.n_rows} must equal the number of entity rows E = {entities.shape[1]}"
         )
-    return _drop(entities, entity_mask, layout, sampled=explore or mode == "uniform", rng=rng)
+    return _drop(entities, entity_mask, layout, sampled=layout.sampled(explore), rng=rng)
 
 
 def entity_dropout_obs_transform(
@@ -165,11 +170,13 @@ def entity_dropout_obs_transform(
 ) -> Callable[[Mapping[str, np.ndarray], np.random.Generator], dict[str, np.ndarray]]:
     """An ``obs_transform(stacked_obs, rng)`` for :func:`rllib_ff.evaluation.run_episodes`."""
     layout = DropoutLayout(type_caps, n_train, mode)
-    sampled = explore or mode == "uniform"
+    sampled = layout.sampled(explore)
 
     def transform(obs: Mapping[str, np.ndarray], rng: np.random.Generator) -> dict[str, np.ndarray]:
-        ent, mask = _drop(np.asarray(obs[ENTITIES]), np.asarray(obs[ENTITY_MASK]), layout, sampled=sampled, rng=rng)
-        return {**obs, ENTITIES: ent, ENTITY_MASK: mask}
+        ent, mask = _drop(
+            np.asarray(obs[Keys.ENTITIES]), np.asarray(obs[Keys.ENTITY_MASK]), layout, sampled=sampled, rng=rng
+        )
+        return {**obs, Keys.ENTITIES: ent, Keys.ENTITY_MASK: mask}
 
     return transform
 
@@ -203,9 +210,6 @@ class EntityDropout(ConnectorV2):
     ) -> None:
         super().__init__(input_observation_space, input_action_space, **kwargs)
         self._layout = DropoutLayout(type_caps, n_train, mode)
-        self.type_caps = self._layout.type_caps
-        self.n_train = tuple(int(n) for n in self._layout.n_train)
-        self.mode = mode
         self._rng = np.random.default_rng(seed)
         #: (episode id, agent id) -> id() of the observation this piece last wrote back there.
         self._written: dict[tuple[Any, Any], int] = {}
@@ -243,14 +247,14 @@ class EntityDropout(ConnectorV2):
         if not agent_episodes:
             return batch
         ent, mask = _drop(
-            np.stack([o[ENTITIES] for o in observations]),
-            np.stack([o[ENTITY_MASK] for o in observations]),
+            np.stack([o[Keys.ENTITIES] for o in observations]),
+            np.stack([o[Keys.ENTITY_MASK] for o in observations]),
             self._layout,
-            sampled=self.mode == "uniform" or explore is None or bool(explore),
+            sampled=self._layout.sampled(explore),
             rng=self._rng,
         )
         for i, (sa, obs, key) in enumerate(zip(agent_episodes, observations, keys)):
-            new = {**obs, ENTITIES: ent[i], ENTITY_MASK: mask[i]}
+            new = {**obs, Keys.ENTITIES: ent[i], Keys.ENTITY_MASK: mask[i]}
             sa.set_observations(new_data=new, at_indices=-1)
             # The episode holds ``new`` from now on, so no other object can have its id meanwhile.
             seen[key] = id(new)
