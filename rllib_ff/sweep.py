@@ -1,7 +1,7 @@
 """Ray Tune sweeps of one (env, method) sweep config (``tune_configs/<env>/<method>.yaml``).
 
 ``make_tuner(cfg, storage=..., name=...)`` builds a :class:`ray.tune.Tuner` over
-:func:`qmix_trial`; ``restore_tuner(path, cfg)`` continues an interrupted sweep.
+:func:`qmix_trial`; ``restore_tuner(path)`` continues an interrupted sweep.
 
 A trial (:func:`qmix_trial`):
 
@@ -32,7 +32,7 @@ import json
 import os
 import tempfile
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -146,7 +146,7 @@ def qmix_trial(params: Mapping[str, Any]) -> None:
         algo.stop()
 
 
-def trial_resources(cfg: SweepConfig, *, num_env_runners: int) -> Any:
+def trial_resources(*, num_env_runners: int) -> Any:
     """One placement group per trial: the trial (learner) plus its env runners, 1 CPU each."""
     from ray import tune
 
@@ -154,10 +154,10 @@ def trial_resources(cfg: SweepConfig, *, num_env_runners: int) -> Any:
     return tune.PlacementGroupFactory(bundles, strategy="PACK")
 
 
-def _trainable(cfg: SweepConfig, num_env_runners: int) -> Any:
+def _trainable(num_env_runners: int) -> Any:
     from ray import tune
 
-    return tune.with_resources(qmix_trial, trial_resources(cfg, num_env_runners=num_env_runners))
+    return tune.with_resources(qmix_trial, trial_resources(num_env_runners=num_env_runners))
 
 
 def _run_config(cfg: SweepConfig, *, storage: str | os.PathLike, name: str, max_failures: int, verbose: int) -> Any:
@@ -196,7 +196,7 @@ def make_tuner(
 
     param_space = {**cfg.param_space(), SWEEP_CONTEXT: trial_context(cfg, seed=seed, num_env_runners=num_env_runners)}
     return tune.Tuner(
-        _trainable(cfg, num_env_runners),
+        _trainable(num_env_runners),
         param_space=param_space,
         tune_config=tune.TuneConfig(
             metric=cfg.metric,
@@ -208,14 +208,14 @@ def make_tuner(
     )
 
 
-def restore_tuner(path: str | os.PathLike, cfg: SweepConfig, *, num_env_runners: int = 1) -> Any:
+def restore_tuner(path: str | os.PathLike, *, num_env_runners: int = 1) -> Any:
     """Continue the sweep stored at ``path``: finished trials are kept, unfinished ones resume from
     their latest checkpoint, errored ones too (``resume_errored``)."""
     from ray import tune
 
     return tune.Tuner.restore(
         str(Path(path).resolve()),
-        trainable=_trainable(cfg, num_env_runners),
+        trainable=_trainable(num_env_runners),
         resume_unfinished=True,
         resume_errored=True,
     )
@@ -239,7 +239,3 @@ def summarize(results: Any, cfg: SweepConfig) -> list[dict[str, Any]]:
     sign = -1.0 if cfg.mode == "max" else 1.0
     rows.sort(key=lambda row: (row[cfg.metric] is None, sign * (row[cfg.metric] or 0.0)))
     return rows
-
-
-def trial_dirs(experiment: str | os.PathLike) -> Sequence[Path]:
-    return sorted(p for p in Path(experiment).iterdir() if p.is_dir() and p.name.startswith("qmix_trial"))

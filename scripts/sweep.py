@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     init_ray(num_cpus=args.num_cpus)
     try:
         if args.resume:
-            tuner = restore_tuner(experiment, cfg, num_env_runners=args.num_env_runners)
+            tuner = restore_tuner(experiment, num_env_runners=args.num_env_runners)
         else:
             tuner = make_tuner(
                 cfg,
