@@ -89,13 +89,13 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from rllib_ff.configs import BUDGET_KEYS, FLICKER_FUSION, METHODS, load_defaults, settable_keys
+from rllib_ff.configs import BUDGET_KEYS, FLICKER_FUSION, METHODS, check_budget, is_int, load_defaults, settable_keys
 
 #: The two OOD benchmarks of each env, in table order, and their column labels.
 OOD_DOMAINS = ("ood1", "ood2")
 DOMAIN_LABELS = {"in_domain": "in-domain", "ood1": "OOD1", "ood2": "OOD2"}
 #: Domains of the periodic and of the final evaluation (in_domain for reference).
-EVAL_DOMAINS = ("in_domain", "ood1", "ood2")
+EVAL_DOMAINS = tuple(mpev2.DOMAINS)
 PLAN_KEYS = ("name", "envs", "methods", "seeds", "budget", "eval", "overrides")
 REQUIRED_KEYS = ("name", "envs", "methods", "seeds", "budget")
 EVAL_KEYS = ("episodes", "seed")
@@ -204,10 +204,6 @@ def _plan_error(source: str, field_name: str, problem: str, allowed: Any = None)
     return ValueError(msg)
 
 
-def _is_int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
 def _names(source: str, key: str, value: Any, allowed: Sequence[str]) -> tuple[str, ...]:
     if not isinstance(value, list) or not value:
         raise _plan_error(source, key, f"must be a non-empty list, got {value!r}", list(allowed))
@@ -221,20 +217,12 @@ def _names(source: str, key: str, value: Any, allowed: Sequence[str]) -> tuple[s
 
 def _budget(source: str, value: Any, envs: Sequence[str]) -> dict[str, Budget]:
     if value == BUDGET_FROM_DEFAULTS:
-        return {env: Budget(**{k: load_defaults(env)["budget"][k] for k in BUDGET_KEYS}) for env in envs}
+        return {env: Budget(**load_defaults(env)["budget"]) for env in envs}
     if not isinstance(value, dict):
         raise _plan_error(
             source, "budget", f"must be a mapping or {BUDGET_FROM_DEFAULTS!r}, got {value!r}", list(BUDGET_KEYS)
         )
-    unknown = sorted(set(value) - set(BUDGET_KEYS))
-    if unknown:
-        raise _plan_error(source, "budget", f"unknown key(s) {unknown}", list(BUDGET_KEYS))
-    for k in BUDGET_KEYS:
-        if k not in value:
-            raise _plan_error(source, f"budget.{k}", "is missing (a positive int)", list(BUDGET_KEYS))
-        if not _is_int(value[k]) or value[k] <= 0:
-            raise _plan_error(source, f"budget.{k}", f"must be a positive int, got {value[k]!r}")
-    budget = Budget(**value)
+    budget = Budget(**check_budget(source, value))
     return dict.fromkeys(envs, budget)
 
 
@@ -245,9 +233,9 @@ def _eval_spec(source: str, value: Any) -> EvalSpec:
     if unknown:
         raise _plan_error(source, "eval", f"unknown key(s) {unknown}", list(EVAL_KEYS))
     spec = {**DEFAULT_EVAL, **value}
-    if not _is_int(spec["episodes"]) or spec["episodes"] <= 0:
+    if not is_int(spec["episodes"]) or spec["episodes"] <= 0:
         raise _plan_error(source, "eval.episodes", f"must be a positive int, got {spec['episodes']!r}")
-    if not _is_int(spec["seed"]) or spec["seed"] < 0:
+    if not is_int(spec["seed"]) or spec["seed"] < 0:
         raise _plan_error(source, "eval.seed", f"must be a non-negative int, got {spec['seed']!r}")
     return EvalSpec(**spec)
 
@@ -292,7 +280,7 @@ def parse_plan(data: Any, source: str = "<plan>") -> Plan:
     envs = _names(source, "envs", data["envs"], mpev2.ENVS)
     methods = _names(source, "methods", data["methods"], list(METHODS))
     seeds = data["seeds"]
-    if not isinstance(seeds, list) or not seeds or not all(_is_int(s) and s >= 0 for s in seeds):
+    if not isinstance(seeds, list) or not seeds or not all(is_int(s) and s >= 0 for s in seeds):
         raise _plan_error(source, "seeds", f"must be a non-empty list of non-negative ints, got {seeds!r}")
     if len(set(seeds)) != len(seeds):
         raise _plan_error(source, "seeds", f"lists a seed twice: {seeds}")

@@ -98,16 +98,13 @@ def load_defaults(env: str) -> dict[str, dict[str, Any]]:
     unknown = set(data) - set(SECTIONS)
     if unknown:
         raise ValueError(f"{path}: unknown section(s) {sorted(unknown)}; allowed: {list(SECTIONS)}")
-    budget = data.get("budget", {})
-    bad = set(budget) - set(BUDGET_KEYS)
-    if bad:
-        raise ValueError(f"{path}: budget has unknown key(s) {sorted(bad)}; allowed: {list(BUDGET_KEYS)}")
+    budget = check_budget(str(path), data.get("budget"))
     allowed = settable_keys()
     for section in ("common", "mlp", "attention"):
         for key in data.get(section) or {}:
             if key not in allowed:
                 raise ValueError(f"{path}: {section}.{key} is not a QMIXConfig training/env-runner field")
-    return {s: dict(data.get(s) or {}) for s in SECTIONS}
+    return {"budget": budget, **{s: dict(data.get(s) or {}) for s in SECTIONS[1:]}}
 
 
 def training_overrides(env: str, method: str) -> dict[str, Any]:
@@ -184,8 +181,25 @@ def _is_real(x: Any) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
-def _is_int(x: Any) -> bool:
+def is_int(x: Any) -> bool:
+    """A real ``int`` (YAML's ``true`` is a bool, not a count)."""
     return isinstance(x, int) and not isinstance(x, bool)
+
+
+def check_budget(source: str, budget: Any) -> dict[str, int]:
+    """A ``budget`` section (defaults, sweep configs, benchmark plans): exactly :data:`BUDGET_KEYS`,
+    positive ints; ``ValueError`` naming ``source``, the field and the allowed keys otherwise."""
+    if not isinstance(budget, Mapping):
+        raise ValueError(f"{source}: budget: must be a mapping, got {budget!r}; allowed keys: {list(BUDGET_KEYS)}")
+    unknown = sorted(set(budget) - set(BUDGET_KEYS))
+    if unknown:
+        raise ValueError(f"{source}: budget: unknown key(s) {unknown}; allowed: {list(BUDGET_KEYS)}")
+    for key in BUDGET_KEYS:
+        if key not in budget:
+            raise ValueError(f"{source}: budget.{key}: is missing (a positive int); allowed: {list(BUDGET_KEYS)}")
+        if not is_int(budget[key]) or budget[key] <= 0:
+            raise ValueError(f"{source}: budget.{key}: must be a positive int, got {budget[key]!r}")
+    return {k: budget[k] for k in BUDGET_KEYS}
 
 
 def _check_sampler(where: str, spec: Any) -> None:
@@ -201,7 +215,7 @@ def _check_sampler(where: str, spec: Any) -> None:
         if any(a == b for i, a in enumerate(args) for b in args[i + 1 :]):
             raise ValueError(f"{where}.{name} has repeated values: {args!r}")
         return
-    ok_type = _is_int if name == "randint" else _is_real
+    ok_type = is_int if name == "randint" else _is_real
     kind = "ints" if name == "randint" else "numbers (write 1.0e-4: YAML reads 1e-4 as a string)"
     if not isinstance(args, list) or len(args) != 2 or not all(map(ok_type, args)):
         raise ValueError(f"{where}.{name} needs [lo, hi] with lo, hi {kind}, got {args!r}")
@@ -267,18 +281,12 @@ def load_sweep_config(path: str | Path) -> SweepConfig:
             f"tune_configs/{rel.as_posix()}; expected tune_configs/{env}/{method}.yaml"
         )
     num_samples = data["num_samples"]
-    if not _is_int(num_samples) or num_samples <= 0:
+    if not is_int(num_samples) or num_samples <= 0:
         raise ValueError(f"{path}: num_samples must be a positive int, got {num_samples!r}")
     metric = one_of("metric", METRICS)
     mode = one_of("mode", MODES)
 
-    budget = data["budget"]
-    if not isinstance(budget, Mapping) or set(budget) != set(BUDGET_KEYS):
-        keys = sorted(budget) if isinstance(budget, Mapping) else budget
-        raise ValueError(f"{path}: budget must have exactly the keys {list(BUDGET_KEYS)}, got {keys!r}")
-    for key in BUDGET_KEYS:
-        if not _is_int(budget[key]) or budget[key] <= 0:
-            raise ValueError(f"{path}: budget.{key} must be a positive int, got {budget[key]!r}")
+    budget = check_budget(str(path), data["budget"])
 
     search_space, fixed = data["search_space"], data["fixed"]
     for field, value in (("search_space", search_space), ("fixed", fixed)):
@@ -315,7 +323,7 @@ def load_sweep_config(path: str | Path) -> SweepConfig:
         num_samples=num_samples,
         metric=metric,
         mode=mode,
-        budget={k: budget[k] for k in BUDGET_KEYS},
+        budget=budget,
         search_space={k: {n: list(a) for n, a in spec.items()} for k, spec in search_space.items()},
         fixed=fixed,
     )
