@@ -56,6 +56,7 @@ import argparse
 import os
 import platform
 import resource
+import statistics
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -467,12 +468,6 @@ def median_result(results: Sequence[Result]) -> Result:
     return ordered[(len(ordered) - 1) // 2]
 
 
-def median(values: Sequence[float]) -> float:
-    ordered = sorted(values)
-    mid = len(ordered) // 2
-    return ordered[mid] if len(ordered) % 2 else 0.5 * (ordered[mid - 1] + ordered[mid])
-
-
 def report_summary(results: Sequence[Result], log: Callable) -> None:
     """One row per method (the median over repeats), FF overheads, targets."""
     by_method: dict[str, list[Result]] = {}
@@ -485,7 +480,7 @@ def report_summary(results: Sequence[Result], log: Callable) -> None:
     log(f"{'method':<18}{'end-to-end':>12}{'sampling-only':>15}{'ratio':>7}{'updates':>9}{'peak RSS MiB':>14}")
     rows = {}
     for method, rs in by_method.items():
-        rate, sample_rate = median([r.rate for r in rs]), median([r.sample_rate for r in rs])
+        rate, sample_rate = statistics.median([r.rate for r in rs]), statistics.median([r.sample_rate for r in rs])
         rep = median_result(rs)
         rows[method] = (rate, sample_rate, rs)
         rss = f"{rep.driver_rss_mib + rep.runner_rss_mib:,.0f}"
@@ -503,7 +498,7 @@ def report_summary(results: Sequence[Result], log: Callable) -> None:
             per = [overhead_pct(b.rate, r.rate) for b, r in zip(base[2], rs)]
             line += " (per repeat, end-to-end: " + ", ".join(f"{x:+.1f}%" for x in per) + ")"
         log(line)
-        share = median([100 * r.dropout_s / max(r.runner_s.get(R_SAMPLE, 0.0), 1e-9) for r in rs])
+        share = statistics.median([100 * r.dropout_s / max(r.runner_s.get(R_SAMPLE, 0.0), 1e-9) for r in rs])
         log(f"  {R_DROPOUT} itself: {share:.1f}% of the runner's sample time (median; timed on the runner)")
     for method, (rate, _, _) in rows.items():
         log(
