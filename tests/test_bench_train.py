@@ -85,3 +85,11 @@ def test_summary_reports_medians_and_ff_overhead_per_repeat() -> None:
     assert "overhead ff_mlp vs qmix_mlp (wall time per env step): +4.8% end-to-end" in text
     assert "(per repeat, end-to-end: +11.1%, +4.8%, +4.3%)" in text
     assert "EntityDropout itself: 3.0% of the runner's sample time" in text
+
+
+@pytest.mark.parametrize("argv", [["--repeats", "0"], ["--seconds", "0"], ["--methods", "qmix_gru"]])
+def test_bad_arguments_are_refused(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        load_bench_train().parse_args(argv)
+    err = capsys.readouterr().err
+    assert argv[0] in err or "invalid choice" in err, err

@@ -176,3 +176,19 @@ def test_bad_config_is_refused_naming_file_and_field(tmp_path: Path, change: dic
     out = subprocess.run(sweep_cmd(config, tmp_path / "s"), cwd=ROOT, env=sweep_env(), capture_output=True, text=True)
     assert out.returncode != 0
     assert "bad.yaml" in out.stderr and field in out.stderr, out.stderr[-2000:]
+
+
+def test_resume_and_overwrite_are_refused_with_the_reason(tmp_path: Path) -> None:
+    """``--resume`` needs an existing sweep; without it an existing sweep is never overwritten."""
+    config = write_config(tmp_path / "sweep.yaml", [3e-4])
+    storage = tmp_path / "storage"
+    out = subprocess.run(
+        sweep_cmd(config, storage, "--name", "s", "--resume"), cwd=ROOT, env=sweep_env(), capture_output=True, text=True
+    )
+    assert out.returncode != 0 and "--resume given but" in out.stderr and "does not exist" in out.stderr
+    (storage / "s").mkdir(parents=True)
+    out = subprocess.run(
+        sweep_cmd(config, storage, "--name", "s"), cwd=ROOT, env=sweep_env(), capture_output=True, text=True
+    )
+    assert out.returncode != 0 and "exists; pass --resume" in out.stderr, out.stderr[-2000:]
+    assert list((storage / "s").iterdir()) == []  # nothing written there
