@@ -246,7 +246,14 @@ def test_shipped_plans() -> None:
     assert set(paper.envs) == set(mpev2.ENVS) and set(paper.methods) == set(METHODS) and len(paper.seeds) == 5
     assert all(paper.budget(env) == bm.Budget(3_000_000, 20_000, 15) for env in mpev2.ENVS)
     assert dict(paper.overrides) == {}
-    for path in (PLANS / "small.yaml", PLANS / "paper.yaml"):
+    evidence = bm.load_plan(PLANS / "evidence.yaml")
+    assert evidence.envs == ("spread", "tag") and evidence.methods == ("qmix_mlp", "ff_mlp")
+    assert evidence.seeds == (0, 1, 2) and dict(evidence.overrides) == {}, "the defaults, no short-budget schedule"
+    assert all(evidence.budget(env).total_env_steps == 1_000_000 for env in evidence.envs)
+    assert evidence.evaluation == bm.EvalSpec(30, 50000)
+    evidence.check_configs()
+    assert sorted(PLANS.glob("*.yaml")) == sorted(PLANS / f"{n}.yaml" for n in ("small", "paper", "evidence"))
+    for path in sorted(PLANS.glob("*.yaml")):
         lines = path.read_text().splitlines()
         top = [ln.split(":")[0] for ln in lines if ln and not ln.startswith(("#", " "))]
         assert top == list(bm.PLAN_KEYS)
