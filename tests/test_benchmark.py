@@ -13,6 +13,7 @@ import importlib.util
 import json
 import os
 import re
+import shutil
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -385,6 +386,19 @@ def test_benchmark_end_to_end(ray_session: None, tmp_path: Path) -> None:
     assert ckpt.stat().st_mtime_ns == mtime
     assert sum("not trained again" in s for s in logs) == 2
     pd.testing.assert_frame_equal(pd.read_csv(bench / "results.csv"), results)
+    # A run killed mid-training (spec and a partial eval.csv, no checkpoint yet) restarts from its
+    # start: its curve is rewritten whole, nothing of the killed attempt is mixed in.
+    killed = bm.run_dir(bench, "spread", "ff_mlp", 0)
+    shutil.rmtree(killed / "checkpoint")
+    (killed / bm.FINAL_EVAL).unlink()
+    fields = csv_fields(bm.EVAL_DOMAINS)
+    (killed / EVAL_CSV).write_text(",".join(fields) + "\n" + ",".join(["0"] * len(fields)) + "\n")
+    logs.clear()
+    bm.run_benchmark(bm.load_plan(plan_path), out, log=logs.append)
+    assert sum("not trained again" in s for s in logs) == 1 and (killed / "checkpoint").is_dir()
+    ev = pd.read_csv(killed / EVAL_CSV)
+    assert len(ev) == 3 and ev["env_steps"].iloc[0] == 0 and ev["env_steps"].iloc[-1] >= 600
+    assert (killed / bm.FINAL_EVAL).is_file()
     # A changed plan under the same name is refused rather than mixed in.
     changed = write_plan(tmp_path, {**plan_data, "overrides": {**TINY_OVERRIDES, "lr": 1e-3}}, "changed.yaml")
     with pytest.raises(ValueError, match="another spec"):
