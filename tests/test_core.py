@@ -12,11 +12,15 @@ from mpev2.core import (
     DAMPING,
     DT,
     MASS,
+    PLACEMENT_TRIES,
     EntityType,
+    Scenario,
+    Simulation,
     World,
     boundary_positions,
-    scripted_force,
+    velocity_control,
 )
+from mpev2.domains import Domain
 
 
 def world(*types: EntityType, caps=None) -> World:
@@ -64,9 +68,125 @@ def test_coincident_centres_give_no_nan():
     assert np.isfinite(w.vel).all()
 
 
-def test_scripted_force_norm_capped_at_one():
-    f = scripted_force(np.array([[3.0, 4.0], [0.3, 0.4], [0.0, 0.0]]))
-    np.testing.assert_allclose(np.linalg.norm(f, axis=1), [1.0, 0.5, 0.0])
+class _GoalBot(Scenario):
+    """One static agent far away and scripted bots that head for fixed goal points."""
+
+    name = "goal_bot"
+    types = (EntityType("agent", movable=False), EntityType("bot", accel=3.0))  # accel must not matter
+    scripted = ("bot",)
+
+    def __init__(self, goals: np.ndarray) -> None:
+        self.goals = goals
+
+    def scripted_goals(self, world: World, rng: np.random.Generator) -> np.ndarray:
+        out = np.zeros((world.n_slots, 2))
+        out[world.slots(1)] = self.goals
+        return out
+
+    def reward(self, world: World) -> float:
+        return 0.0
+
+
+def old_rule(offset: np.ndarray) -> np.ndarray:
+    """The previous scripted force: along the offset, norm capped at 1 (kept to show it differs)."""
+    return offset / np.maximum(np.linalg.norm(offset, axis=1, keepdims=True), 1.0)
+
+
+# (position, velocity, goal) -> force u, by hand: u = (d - v dt) / dt - v (1 - damping), d = goal - p,
+# then u / |u| where |u| > 1.
+HAND = [
+    # at rest, 0.05 from the goal: u = 0.05 / 0.1 = 0.5 (the old rule pushed with 0.05)
+    ((0.0, 0.0), (0.0, 0.0), (0.05, 0.0), (0.5, 0.0)),
+    # at speed 0.8 towards a goal 0.03 ahead: u = (0.03 - 0.08) / 0.1 - 0.6 = -1.1 -> brakes with (-1, 0);
+    # the old rule pushed on, (0.03, 0)
+    ((0.0, 0.0), (0.8, 0.0), (0.03, 0.0), (-1.0, 0.0)),
+    # at speed 1 along x, goal (0.5, 0.5) away: u = (0.4 / 0.1 - 0.75, 0.5 / 0.1) = (3.25, 5) -> / 5.9636
+    ((0.0, 0.0), (1.0, 0.0), (0.5, 0.5), (3.25 / np.hypot(3.25, 5.0), 5.0 / np.hypot(3.25, 5.0))),
+    # slow drift, goal 0.022 away: u = ((0.02 - 0.01) / 0.1 - 0.075, (-0.01 + 0.02) / 0.1 + 0.15) = (0.025, 0.25)
+    ((1.0, 1.0), (0.1, -0.2), (1.02, 0.99), (0.025, 0.25)),
+]
+
+
+def test_velocity_control_matches_hand_computation_and_differs_from_old_rule():
+    p, v, goal, expected = (np.array(col, dtype=np.float64) for col in zip(*HAND, strict=True))
+    u = velocity_control(goal - p, v)
+    np.testing.assert_allclose(u, expected, rtol=1e-12, atol=1e-12)
+    assert np.linalg.norm(u, axis=1).max() <= 1.0 + 1e-12
+    old = old_rule(goal - p)
+    assert (np.abs(u - old).max(axis=1) > 0.05).all()  # every state: the old rule gives another force
+    assert np.linalg.norm(u[0]) == pytest.approx(10 * np.linalg.norm(old[0]))  # within 0.1: 10x the push
+
+
+def test_scripted_entities_move_by_the_controller_without_accel():
+    p, v, goal, expected = (np.array(col, dtype=np.float64) for col in zip(*HAND, strict=True))
+    sc = _GoalBot(goal)
+    sim = Simulation(
+        sc,
+        Domain("d", {"agent": 1, "bot": len(HAND)}).validated(("agent", "bot")),
+        {"agent": 1, "bot": 4},
+        evaluation=False,
+    )
+    sim.reset(np.random.default_rng(0))
+    w = sim.world
+    bots = w.slots(1)
+    w.pos[w.slots(0)] = [50.0, 50.0]
+    w.pos[bots], w.vel[bots] = p, v
+    sim.step(np.zeros(1, dtype=np.int64))
+    np.testing.assert_allclose(w.pos[bots], p + v * DT, rtol=1e-12)  # position first, old velocity
+    np.testing.assert_allclose(w.vel[bots], v * (1 - DAMPING) + expected / MASS * DT, rtol=1e-12, atol=1e-12)
+
+
+def test_scenario_type_names_are_checked():
+    class Bad(_GoalBot):
+        scripted = ("agent",)
+
+    dom = Domain("d", {"agent": 1, "bot": 1}).validated(("agent", "bot"))
+    with pytest.raises(ValueError, match="scripted 'agent' is not one of"):
+        Simulation(Bad(np.zeros((1, 2))), dom, {"agent": 1, "bot": 1}, evaluation=False)
+
+    class Bad2(_GoalBot):
+        overlap_free = (("agent", "nope"),)
+
+    with pytest.raises(ValueError, match="overlap_free 'nope' is not one of"):
+        Simulation(Bad2(np.zeros((1, 2))), dom, {"agent": 1, "bot": 1}, evaluation=False)
+
+
+class _Crowded(_GoalBot):
+    """Every reset position is drawn in a tiny square: the placement must re-draw (or give up)."""
+
+    overlap_free = (("agent", "bot"),)
+    half = 0.2
+
+    def __init__(self) -> None:
+        super().__init__(np.zeros((1, 2)))
+        self.draws = 0
+
+    def init_positions(self, type_name: str, n: int, rng: np.random.Generator) -> np.ndarray:
+        self.draws += n
+        return rng.uniform(-self.half, self.half, size=(n, 2))
+
+
+def test_overlap_free_placement_redraws_until_clear():
+    sc = _Crowded()
+    dom = Domain("d", {"agent": 1, "bot": 4}).validated(("agent", "bot"))
+    sim = Simulation(sc, dom, {"agent": 1, "bot": 4}, evaluation=False)
+    for seed in range(200):
+        sim.reset(np.random.default_rng(seed))
+        w = sim.world
+        d = w.distance(np.flatnonzero(w.present), np.flatnonzero(w.present))
+        assert (d[~np.eye(len(d), dtype=bool)] > 0).all(), seed
+    assert sc.draws > 200 * 5  # there were overlaps to re-draw
+
+
+def test_overlap_free_placement_gives_up_after_the_last_try():
+    sc = _Crowded()
+    sc.half = 0.0  # every draw is the origin: no placement can succeed
+    dom = Domain("d", {"agent": 1, "bot": 2}).validated(("agent", "bot"))
+    sim = Simulation(sc, dom, {"agent": 1, "bot": 2}, evaluation=False)
+    sim.reset(np.random.default_rng(0))
+    # 3 drawn at spawn; the two bots each get PLACEMENT_TRIES - 1 more draws, then keep the last.
+    assert sc.draws == 3 + 2 * (PLACEMENT_TRIES - 1)
+    assert (sim.world.pos[sim.world.present] == 0).all()
 
 
 def test_boundary_positions_on_the_square():

@@ -9,8 +9,9 @@ from conftest import PAIRS, pair_id
 from mpev2.core import EVAL_WINDOW_MARGIN
 from mpev2.domains import DOMAIN_TABLE
 
-# SPEC.md section 3, written out again independently of mpev2.domains: (init, intra) per type.
-SPEC_TABLE = {
+# The paper's appendix A composition tables, written out again independently of mpev2.domains:
+# (init, intra) per type.
+PAPER_TABLE = {
     "two": {  # spread, tag, repel, hunt: (agent, other)
         "in_domain": {"agent": ((1, 3), (1, 1)), "other": ((1, 3), (1, 1))},
         "ood1": {"agent": ((5, 5), (1, 2)), "other": ((5, 5), (0, 0))},
@@ -45,10 +46,10 @@ SPEC_TABLE = {
 
 
 def spec_row(env: str, domain: str) -> dict[str, tuple[tuple[int, int], tuple[int, int]]]:
-    if env in SPEC_TABLE:
-        return SPEC_TABLE[env][domain]
+    if env in PAPER_TABLE:
+        return PAPER_TABLE[env][domain]
     other = mpev2.ENTITY_TYPES[env][1]
-    row = SPEC_TABLE["two"][domain]
+    row = PAPER_TABLE["two"][domain]
     return {"agent": row["agent"], other: row["other"]}
 
 

@@ -1,4 +1,4 @@
-"""FlickerFusion entity dropout: the numpy core and the env-to-module connector (SPEC.md section 5)."""
+"""FlickerFusion entity dropout: the numpy core and the env-to-module connector (rules: its module docstring)."""
 
 from __future__ import annotations
 

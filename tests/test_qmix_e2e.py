@@ -399,7 +399,7 @@ def test_render_script_renders_trained_team(spread_run: dict[str, Any], tmp_path
     argv = ["--checkpoint", str(spread_run["path"]), "--env", SPREAD, "--domain", "ood1", "--out", str(out)]
     assert module.main(argv) == 0
     frames = iio.imread(out, index=None)
-    spread_t_max = 100  # SPEC.md section 2
+    spread_t_max = 100  # MPEv2 Spread episodes are 100 steps
     assert frames.shape[0] == spread_t_max + 1 and frames.shape[-1] == 3  # reset frame + one per step
     assert frames.std() > 0
     assert [p.name for p in tmp_path.iterdir()] == [out.name]  # written atomically: no temp file left

@@ -27,7 +27,7 @@ TARGET = "target"
 RESET = "reset"
 STEP = "step"
 PAIRS = [(env, domain) for env in mpev2.ENVS for domain in mpev2.DOMAINS]
-#: Spread's evaluation entry window of added entities (event steps ``[10, t_max - 10)``, SPEC).
+#: Spread's evaluation entry window of added entities (event steps ``[10, t_max - 10)``).
 EVAL_ENTRY_LO, EVAL_ENTRY_HI = 10, 90
 LEAVE_DOMAIN = mpev2.Domain("leave", init={AGENT: 3, TARGET: 2}, leave={AGENT: 1})
 LEAVE_EPISODES = 5

@@ -1,7 +1,7 @@
 """Per-env properties with a heuristic policy, and rewards recomputed from positions.
 
 The reward formulas here are written out again with plain Python loops over the present
-entities (SPEC.md section 2, paper A2-A7), independently of the scenario code.
+entities (paper appendix A2-A7), independently of the scenario code.
 """
 
 from __future__ import annotations
@@ -174,3 +174,100 @@ def test_repel_penalty_keeps_literal_two():
 
     pen = boundary_penalty(np.array([[2.6, 0.0], [2.4, 0.0], [30.0, 0.0]]), 2.5)
     assert pen[0] == pytest.approx(-(5**0.6)) and pen[1] == 0.0 and pen[2] == -25.0
+
+
+def hunt_world(agent_pos, adv_pos, adv_vel=None):
+    """A Hunt world with the given agents and adversaries (positions set by hand, after reset)."""
+    agent_pos, adv_pos = np.asarray(agent_pos, float), np.asarray(adv_pos, float)
+    env = mpev2.parallel_env("hunt", mpev2.Domain("fixed", {"agent": len(agent_pos), "adversary": len(adv_pos)}))
+    env.reset(seed=0)
+    w = env.sim.world
+    w.pos[w.slots(0)], w.pos[w.slots(1)] = agent_pos, adv_pos
+    w.vel[w.slots(1)] = 0.0 if adv_vel is None else adv_vel
+    return env, w
+
+
+def hunt_offsets(env, w, rng) -> np.ndarray:
+    """Hunt's goal vectors ``d`` (goal point - position) of the adversaries."""
+    adv = w.slots(1)
+    return env.scenario.scripted_goals(w, rng)[adv] - w.pos[adv]
+
+
+def test_hunt_flees_the_nearest_agent_within_half_the_bound():
+    # Adversary 0: nearest agent (0, 0) at centre distance 0.5 < B/2 = 1 -> d = p - p_agent.
+    # Adversary 1: nearest agent (1.5, 1.5) at 0.99 < 1 -> d = (0.7, 0.7) (the other agent is farther).
+    env, w = hunt_world([[0.0, 0.0], [1.5, 1.5]], [[0.3, 0.4], [1.5 - 0.7, 1.5 - 0.7]])
+    d = hunt_offsets(env, w, np.random.default_rng(0))
+    np.testing.assert_allclose(d, [[0.3, 0.4], [-0.7, -0.7]], atol=1e-12)
+    env.step({"agent_0": 0, "agent_1": 0})  # the controller then pushes straight away (at rest: u = d / dt, capped)
+    np.testing.assert_allclose(w.vel[w.slots(1)], np.array([[0.6, 0.8], [-(0.5**0.5)] * 2]) / 2 * 0.1, atol=1e-12)
+
+
+def test_hunt_moves_at_random_when_no_agent_is_within_half_the_bound():
+    env, w = hunt_world([[0.0, 0.0]], [[1.01, 0.0], [0.0, -1.2]])  # centre distances 1.01 and 1.2 >= 1
+    rng = np.random.default_rng(0)
+    d = np.stack([hunt_offsets(env, w, rng) for _ in range(4000)])  # (draws, adversary, axis)
+    assert (np.abs(d) <= 1.0).all()
+    assert (d.min(axis=0) < -0.99).all() and (d.max(axis=0) > 0.99).all()  # the whole square U(-1, 1)^2
+    assert np.abs(d.mean(axis=0)).max() < 0.05 and np.abs(d.std(axis=0) - 1 / 3**0.5).max() < 0.02
+    assert len(np.unique(d[:, 0, 0])) == len(d)  # a fresh draw every step, no heading kept
+    assert abs(np.corrcoef(d[:, 0, 0], d[:, 1, 0])[0, 1]) < 0.05  # independent per adversary
+
+
+def test_hunt_clamps_an_axis_that_would_leave_the_area():
+    # Adversary 0 drifts out at x (1.95 + 1.0 dt = 2.05 > 2): d_x = 2 - 1.95, y random.
+    # Adversary 1 flees the agent at (-1.5, -1.6) but would cross y = -2 (-1.95 - 0.6 dt): d_y = -2 + 1.95,
+    # its x stays the flee value (-1.8 + 1.5 = -0.3).
+    env, w = hunt_world([[-1.5, -1.6]], [[1.95, 0.0], [-1.8, -1.95]], adv_vel=[[1.0, 0.0], [0.0, -0.6]])
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        d = hunt_offsets(env, w, rng)
+        assert d[0, 0] == pytest.approx(2.0 - 1.95) and abs(d[0, 1]) <= 1.0
+        np.testing.assert_allclose(d[1], [-0.3, -2.0 + 1.95], atol=1e-12)
+    # Inside the area (next position in bounds) nothing is clamped, even right at the edge.
+    env, w = hunt_world([[0.0, 0.0]], [[1.99, 0.0]], adv_vel=[[0.05, 0.0]])
+    assert np.all(np.abs(hunt_offsets(env, w, rng)) <= 1.0)
+
+
+def test_hunt_adversaries_stay_in_the_area():
+    # The clamp acts on the next step's velocity, so an adversary overshoots the edge by about one
+    # step's travel (max speed 1.0 x dt) at most, plus what a contact with an agent pushes; fleeing
+    # adversaries pinned at the edge hover there. Without the clamp they would run away for good.
+    worst = []
+
+    def check(env, r):
+        w = env.sim.world
+        worst.extend(np.abs(w.pos[w.slots(1)]).max(axis=1).tolist())
+
+    for seed in range(4):
+        rollout("hunt", "ood2", "heuristic", seed, hook=check)
+        rollout("hunt", "ood2", "random", seed, hook=check)
+    worst = np.array(worst)
+    assert worst.max() < 2.0 + 0.3 and (worst > 2.0 + 0.1).mean() < 0.02, (worst.max(), (worst > 2.1).mean())
+
+
+@pytest.mark.parametrize(
+    ("env_name", "groups"),
+    [
+        ("tag", [(0, 1)]),
+        ("spread", [(0,), (1,)]),
+        ("guard", [(0, 1)]),
+        ("repel", [(0, 1)]),
+        ("hunt", [(0, 1)]),
+    ],
+)
+def test_reset_positions_do_not_overlap(env_name, groups):
+    # OOD (5 + 5 entities) and in-domain; Repel's 5 adversaries in a 0.4 x 0.4 square overlap often
+    # without re-drawing. The distribution stays init_positions' (e.g. Tag's adversaries in the corner).
+    for domain in ("in_domain", "ood1"):
+        env = mpev2.parallel_env(env_name, domain)
+        for seed in range(150):
+            env.reset(seed=seed)
+            w = env.sim.world
+            for group in groups:
+                slots = np.concatenate([w.slots(l) for l in group])
+                d = w.distance(slots, slots)
+                assert (d[~np.eye(len(slots), dtype=bool)] > 0).all(), (env_name, domain, seed)
+            if env_name == "tag":
+                adv = w.pos[w.slots(1)]
+                assert (adv[:, 0] <= -1.2).all() and (adv[:, 1] >= 1.2).all()

@@ -10,8 +10,8 @@ index is a stable identity for the episode (agent slot ``k`` <-> agent id ``"age
 whole run (default: the maximum over the env's domains), so every array and every observation
 space has one shape for the whole run, whatever enters or leaves.
 
-Observation layout (the env <-> algorithm contract, DESIGN.md)
---------------------------------------------------------------
+Observation layout (the env <-> algorithm contract)
+---------------------------------------------------
 Each agent observes a dict with ``E = sum(cap)`` entity rows and ``F = L + 4`` features:
 
 - ``entities`` ``(E, F)`` float32: per row ``type one-hot (L) ++ abs pos (2) ++ abs vel (2)``.
@@ -25,13 +25,28 @@ Each agent observes a dict with ``E = sum(cap)`` entity rows and ``F = L + 4`` f
 - ``state`` ``(E, F)`` float32 and ``state_mask`` ``(E,)`` int8: the global state for a mixer,
   the same rows in world order (no agent first); never dropped out, never for agent networks.
 
-Physics (SPEC.md section 1)
----------------------------
-Per step, for movable present entities: ``p += v dt; v *= 1 - damping; v += F / m dt``, then
-``|v|`` is clipped to the entity's ``max_speed``. ``F`` = action force (agents: unit direction
-x ``accel``; scripted entities: desired direction with norm capped at 1) + soft contact forces
-between colliding entities, ``contact_force * logaddexp(0, -(dist - r_i - r_j) / margin) *
-margin`` along the centre line. Everything is vectorised over entities.
+Physics
+-------
+Per step, for movable present entities, in this order: ``p += v dt; v *= 1 - damping;
+v += F / m dt``, then ``|v|`` is clipped to the entity's ``max_speed`` (``dt = 0.1``,
+``damping = 0.25``, ``m = 2``). ``F`` = action force + soft contact forces between colliding
+entities, ``contact_force * logaddexp(0, -(dist - r_i - r_j) / margin) * margin`` along the
+centre line (``contact_force = 100``, ``margin = 1e-3``). Everything is vectorised over entities.
+
+Action forces: a learning agent's is the unit direction of its discrete action x its type's
+``accel``. A scripted entity (the scenario's ``scripted`` types) is steered by the one-step
+velocity controller :func:`velocity_control`: with ``d`` the vector from the entity to the goal
+point its scenario names (:meth:`Scenario.scripted_goals`) and ``v`` its velocity,
+``u = (d - v dt) / dt - v (1 - damping)``, scaled to norm 1 if ``|u| > 1``; the force is ``u``
+(no ``accel`` factor). Near the goal, or when moving fast, it brakes instead of pushing on.
+
+Reset placement
+---------------
+The entities present at reset are drawn from :meth:`Scenario.init_positions`. For every group
+of types in :attr:`Scenario.overlap_free`, entities are then visited in type order (as the group
+lists them) and slot order, and each one's position is re-drawn (from the same distribution),
+up to ``PLACEMENT_TRIES = 100`` draws in all, until it overlaps (``|p_i - p_j| <= r_i + r_j``)
+no entity of the group visited before it; after 100 draws the last one is kept.
 """
 
 from __future__ import annotations
@@ -68,8 +83,10 @@ class Keys:
     ALL = (ENTITIES, ENTITY_TYPE, ENTITY_MASK, LAST_ACTION, STATE, STATE_MASK)
 
 
-#: Per-episode entry window (start, stop-offset-from-t_max) at evaluation (SPEC.md section 3).
+#: At evaluation, mid-episode entries happen at steps uniform in ``[10, t_max - 10)``.
 EVAL_WINDOW_MARGIN = 10
+#: Draws per entity in the overlap-free reset placement (see the module docstring).
+PLACEMENT_TRIES = 100
 
 
 @dataclass(frozen=True)
@@ -94,18 +111,21 @@ class EntityType:
 
 
 class Scenario:
-    """What differs between envs: entity types, reset placement, scripted bots and reward.
+    """What differs between envs: entity types, reset placement, scripted bots' goals and reward.
 
     Subclasses set the class attributes and override the hooks; they never touch physics,
-    spawning or padding. ``types[0]`` must be the learning agents.
+    spawning or padding (the controller that moves scripted entities is the core's).
+    ``types[0]`` must be the learning agents.
     """
 
     name: str = ""
     t_max: int = 100
     bound: float = 1.0
     types: tuple[EntityType, ...] = ()
-    #: Types whose entities are moved by :meth:`scripted_directions`.
+    #: Types whose entities are steered towards :meth:`scripted_goals` by :func:`velocity_control`.
     scripted: tuple[str, ...] = ()
+    #: Groups of types whose reset positions are re-drawn until free of overlaps (module docstring).
+    overlap_free: tuple[tuple[str, ...], ...] = ()
 
     def reset(self, world: World, rng: np.random.Generator) -> None:
         """Called after the initial entities are placed (scenario-owned state lives here)."""
@@ -121,10 +141,11 @@ class Scenario:
     def on_spawn(self, world: World, slots: np.ndarray, rng: np.random.Generator) -> None:
         """Called after entities enter mid-episode (e.g. to give a new target a goal)."""
 
-    def scripted_directions(self, world: World, rng: np.random.Generator) -> np.ndarray | None:
-        """Desired move direction ``(C, 2)`` for scripted slots (zeros elsewhere), or None.
+    def scripted_goals(self, world: World, rng: np.random.Generator) -> np.ndarray | None:
+        """Goal points ``(C, 2)``: row ``i`` is where scripted slot ``i`` heads now, or None.
 
-        Called once per step before the physics; ``world.t`` is the number of steps taken.
+        Rows of other slots are ignored. Called once per step before the physics, on the state
+        the agents observed; ``world.t`` is the number of steps taken.
         """
         return None
 
@@ -301,10 +322,16 @@ class World:
         return f[self._agent_gather], self._agent_mask.copy(), f[self._state_gather], self._state_mask.copy()
 
 
-def scripted_force(direction: np.ndarray) -> np.ndarray:
-    """Desired direction -> force with norm capped at 1 (scripted entities)."""
-    norm = np.sqrt((direction**2).sum(-1, keepdims=True))
-    return direction / np.maximum(norm, 1.0)
+def velocity_control(offset: np.ndarray, vel: np.ndarray) -> np.ndarray:
+    """The scripted entities' force ``(n, 2)`` from the offset to their goal and their velocity.
+
+    ``u = (offset - vel dt) / dt - vel (1 - damping)``: the velocity that would cover the
+    remaining offset in the next step (the position update uses the current velocity), less
+    what damping leaves of the current one; scaled to norm 1 where ``|u| > 1``.
+    """
+    u = (offset - vel * DT) / DT - vel * (1.0 - DAMPING)
+    norm = np.sqrt((u**2).sum(-1, keepdims=True))
+    return u / np.maximum(norm, 1.0)
 
 
 @dataclass
@@ -332,7 +359,15 @@ class Simulation:
         self.evaluation = evaluation
         self.world = World(scenario.types, capacity)
         self.t_max = scenario.t_max
-        self._scripted_types = [self.world.type_names.index(t) for t in scenario.scripted]
+        names = self.world.type_names
+        for t in scenario.scripted:  # agents act by their actions, never by the controller
+            if t not in names[1:]:
+                raise ValueError(f"Scenario {scenario.name!r}: scripted {t!r} is not one of {list(names[1:])}")
+        for t in (t for group in scenario.overlap_free for t in group):
+            if t not in names:
+                raise ValueError(f"Scenario {scenario.name!r}: overlap_free {t!r} is not one of {list(names)}")
+        self._scripted_types = [names.index(t) for t in scenario.scripted]
+        self._overlap_free = [[names.index(t) for t in group] for group in scenario.overlap_free]
         self.team_return = 0.0
         self.last_action = np.zeros((int(self.world.caps[0]), N_ACTIONS), dtype=np.float32)
 
@@ -360,7 +395,27 @@ class Simulation:
         self.events = sorted(events)
         self._next_event = 0
         self._leaving: list[int] = []
+        for group in self._overlap_free:
+            self._place_without_overlap(group, rng)
         sc.reset(w, rng)
+
+    def _place_without_overlap(self, group: list[int], rng: np.random.Generator) -> None:
+        """Re-draw reset positions of the group's entities until each overlaps none before it."""
+        w, sc = self.world, self.scenario
+        placed = np.zeros(0, dtype=np.int64)
+        for l in group:
+            for s in w.slots(l):
+                one = np.array([s])
+                for _ in range(PLACEMENT_TRIES - 1):  # the position drawn at spawn was the first try
+                    if not (w.distance(one, placed) <= 0.0).any():
+                        break
+                    w.pos[s] = sc.init_positions(w.type_names[l], 1, rng)[0]
+                placed = np.append(placed, s)
+
+    def _scripted_slots(self) -> np.ndarray:
+        """Present slots of the scripted types."""
+        slots = [self.world.slots(l) for l in self._scripted_types]
+        return slots[0] if len(slots) == 1 else np.concatenate(slots)
 
     def acting_agents(self) -> np.ndarray:
         """Agent slots that act in the next step (present and not leaving), in slot order."""
@@ -380,9 +435,10 @@ class Simulation:
         agents = w.slots(0)
         force = np.zeros((w.n_slots, 2))
         force[agents] = ACTION_DIRECTIONS[actions] * w.accel[agents][:, None]
-        desired = sc.scripted_directions(w, rng)
-        if desired is not None:
-            force += scripted_force(desired)
+        goals = sc.scripted_goals(w, rng)
+        if goals is not None:
+            bots = self._scripted_slots()
+            force[bots] = velocity_control(goals[bots] - w.pos[bots], w.vel[bots])
         w.step(force)
         self.last_action[agents - w.offsets[0]] = _ONE_HOT[actions]
         reward = float(sc.reward(w))

@@ -1,4 +1,4 @@
-"""Entity compositions per environment and domain (SPEC.md section 3, paper appendix A).
+"""Entity compositions per environment and domain (the paper's appendix A tables).
 
 A :class:`Domain` says, for every entity type of an env, how many entities exist at reset
 (``init``), how many are added during the episode (``intra``) and how many leave during the
@@ -103,7 +103,7 @@ def _two_type(other: str, *, other_in: Range, other_ood: int, agents_ood1: Range
 
 _ADVERSARY_INIT_OOD = {"agent": 5, "adversary": 5, "target": (1, 2), "decoy": (1, 2)}
 
-#: ``DOMAIN_TABLE[env][domain]`` -> :class:`Domain`, exactly SPEC.md section 3.
+#: ``DOMAIN_TABLE[env][domain]`` -> :class:`Domain`, exactly the paper's appendix A tables.
 DOMAIN_TABLE: Mapping[str, Mapping[str, Domain]] = MappingProxyType(
     {
         "spread": _two_type("target", other_in=(1, 3), other_ood=5, agents_ood1=(1, 2)),

@@ -1,4 +1,5 @@
-# QMIX defaults for MPEv2 spread (paper appendix "Hyperparameters", SPEC.md section 6).
+# QMIX defaults for MPEv2 spread (paper appendix "Hyperparameters" and the authors'
+# reference configs, which differ from it in places).
 # Keys are QMIXConfig attribute names; `mlp` / `attention` override `common` per backbone.
 # tests/test_configs.py checks that every key is a QMIXConfig attribute and that `common`
 # equals QMIXConfig's code defaults except the per-env keys (epsilon, num_envs_per_env_runner).

@@ -5,7 +5,9 @@ Entity types (L = 4): ``agent`` (learners, accel 1.5, no max speed, non-collidin
 landmarks, non-colliding). ``t_max = 150``, ``B = 1.3``.
 
 Adversaries cannot tell targets from decoys: all of them head for the landmark (target or
-decoy) with the smallest summed distance ``sum_a d(a, landmark)`` to the agents.
+decoy) with the smallest summed distance ``sum_a d(a, landmark)`` to the agents; that landmark is
+their goal point, and the core's one-step velocity controller (``mpev2.core.velocity_control``)
+steers them there.
 
 Reset: everything uniform in ``[-B, B]^2``. Mid-episode: agents and adversaries enter on the
 boundary square, targets and decoys uniformly in ``[-B, B]^2``.
@@ -39,13 +41,12 @@ class Adversary(Scenario):
             return self.init_positions(type_name, n, rng)
         return super().entry_positions(type_name, n, rng)
 
-    def scripted_directions(self, world: World, rng: np.random.Generator) -> np.ndarray:
+    def scripted_goals(self, world: World, rng: np.random.Generator) -> np.ndarray:
         landmarks = np.concatenate([world.slots(2), world.slots(3)])
         lure = landmarks[world.distance(world.slots(0), landmarks).sum(axis=0).argmin()]
-        adv = world.slots(1)
-        desired = np.zeros((world.n_slots, 2))
-        desired[adv] = world.pos[lure] - world.pos[adv]
-        return desired
+        goals = np.zeros((world.n_slots, 2))
+        goals[world.slots(1)] = world.pos[lure]
+        return goals
 
     def reward(self, world: World) -> float:
         targets = world.slots(2)

@@ -3,11 +3,13 @@
 Entity types: ``agent`` (learners, accel 4.0, max speed 1.3, colliding) and ``target``
 (scripted, max speed 1.0, colliding). ``t_max = 200``, ``B = 2``.
 
-Targets head for a goal; every 50 steps (and when a target enters) the goal becomes the
-target's current position + ``U(-0.75, 0.75)^2``, clipped to the play area.
+Targets head for a goal point, steered by the core's one-step velocity controller
+(``mpev2.core.velocity_control``); every 50 steps (and when a target enters) the goal becomes
+the target's current position + ``U(-0.75, 0.75)^2``, clipped to the play area.
 
-Reset: agents uniform in ``[-B, B]^2``; targets ``U(-0.5B, 0.5B)^2``. Mid-episode entries of
-both types on the boundary square.
+Reset: agents uniform in ``[-B, B]^2``; targets ``U(-0.5B, 0.5B)^2``; agents then targets, each
+position re-drawn (up to 100 draws) until it overlaps no entity placed before it. Mid-episode
+entries of both types on the boundary square.
 
 Reward per step (paper A4): for every target, minus the sum of the distances ``d`` of its
 ``ceil(n_a / n_tar)`` closest agents, and ``-5`` per agent-target contact (``d < 0``).
@@ -37,6 +39,7 @@ class Guard(Scenario):
         EntityType("target", max_speed=1.0, collide=True),
     )
     scripted = ("target",)
+    overlap_free = (("agent", "target"),)
 
     def init_positions(self, type_name: str, n: int, rng: np.random.Generator) -> np.ndarray:
         if type_name == "target":
@@ -55,13 +58,10 @@ class Guard(Scenario):
         step = rng.uniform(-GOAL_STEP, GOAL_STEP, size=(len(slots), 2))
         self.goal[slots] = np.clip(world.pos[slots] + step, -self.bound, self.bound)
 
-    def scripted_directions(self, world: World, rng: np.random.Generator) -> np.ndarray:
-        targets = world.slots(1)
+    def scripted_goals(self, world: World, rng: np.random.Generator) -> np.ndarray:
         if world.t > 0 and world.t % GOAL_PERIOD == 0:
-            self._new_goals(world, targets, rng)
-        desired = np.zeros((world.n_slots, 2))
-        desired[targets] = self.goal[targets] - world.pos[targets]
-        return desired
+            self._new_goals(world, world.slots(1), rng)
+        return self.goal
 
     def reward(self, world: World) -> float:
         d = world.distance(world.slots(0), world.slots(1))  # (n_a, n_tar)

@@ -1,15 +1,21 @@
-"""Hunt: agents run down adversaries that flee the nearest agent and otherwise wander.
+"""Hunt: agents run down adversaries that flee a close agent and otherwise jitter at random.
 
 Entity types: ``agent`` (learners, accel 3.0, max speed 1.3, colliding) and ``adversary``
 (scripted, max speed 1.0, colliding). ``t_max = 200``, ``B = 2``.
 
-Adversaries: when the nearest agent is within ``d < 1.0`` they move straight away from it;
-otherwise they wander (a heading that turns by ``U(-0.5, 0.5)`` rad per step, at half
-strength). Beyond ``0.8 B`` on an axis they are steered back towards the centre, so they stay
-in the play area.
+Adversaries, every step, each with ``p`` its position and ``v`` its velocity:
+
+1. goal vector ``d = p - p_a`` (straight away from ``a``) when its nearest agent ``a`` is
+   within ``|p - p_a| < B / 2`` (centre distance); otherwise a fresh ``d ~ U(-1, 1)^2``;
+2. per axis, if ``p + v dt`` would leave ``[-B, B]``, that axis of ``d`` becomes
+   ``(+-B) - p`` (the goal is the edge it would cross), so adversaries stay in the play area;
+3. the goal point ``p + d`` is steered to by the core's one-step velocity controller
+   (``mpev2.core.velocity_control``).
 
 Reset: agents with ``|x|, |y|`` in ``[0.25B, B]`` (random signs, i.e. the four corner regions);
-adversaries ``U(-0.25B, 0.25B)^2``. Mid-episode entries of both types on the boundary square.
+adversaries ``U(-0.25B, 0.25B)^2``; agents then adversaries, each position re-drawn (up to 100
+draws) until it overlaps no entity placed before it. Mid-episode entries of both types on the
+boundary square.
 
 Reward per step (paper A7): ``-(mean_adv min_a d(a, adv) + mean_a min_adv d(a, adv))``.
 
@@ -20,13 +26,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from mpev2.core import EntityType, Scenario, World
+from mpev2.core import DT, EntityType, Scenario, World
 
-FLEE_RADIUS = 1.0
-WANDER_TURN = 0.5
-WANDER_STRENGTH = 0.5
-STEER_START = 0.8  # fraction of B where the pull back to the centre starts
-STEER_GAIN = 2.0
+FLEE_RADIUS = 0.5  # fraction of B: an agent closer than this (centre distance) is fled from
+RANDOM_STEP = 1.0  # half-width of the random goal vector's square
 
 
 class Hunt(Scenario):
@@ -38,6 +41,7 @@ class Hunt(Scenario):
         EntityType("adversary", max_speed=1.0, collide=True),
     )
     scripted = ("adversary",)
+    overlap_free = (("agent", "adversary"),)
 
     def init_positions(self, type_name: str, n: int, rng: np.random.Generator) -> np.ndarray:
         b = self.bound
@@ -46,25 +50,20 @@ class Hunt(Scenario):
             return mag * rng.choice([-1.0, 1.0], size=(n, 2))
         return rng.uniform(-0.25 * b, 0.25 * b, size=(n, 2))
 
-    def reset(self, world: World, rng: np.random.Generator) -> None:
-        self.heading = rng.uniform(0.0, 2 * np.pi, size=world.n_slots)
-
-    def scripted_directions(self, world: World, rng: np.random.Generator) -> np.ndarray:
+    def scripted_goals(self, world: World, rng: np.random.Generator) -> np.ndarray:
         agents, adv = world.slots(0), world.slots(1)
-        d = world.distance(adv, agents)
-        nearest = agents[d.argmin(axis=1)]
-        away = world.pos[adv] - world.pos[nearest]
-        away /= np.maximum(np.sqrt((away**2).sum(-1, keepdims=True)), 1e-9)
-        self.heading[adv] += rng.uniform(-WANDER_TURN, WANDER_TURN, size=len(adv))
-        wander = WANDER_STRENGTH * np.stack([np.cos(self.heading[adv]), np.sin(self.heading[adv])], 1)
-        fleeing = (d.min(axis=1) < FLEE_RADIUS)[:, None]
-        direction = np.where(fleeing, away, wander)
-        pos = world.pos[adv]
-        excess = np.maximum(np.abs(pos) - STEER_START * self.bound, 0.0) / ((1 - STEER_START) * self.bound)
-        direction -= STEER_GAIN * np.sign(pos) * excess
-        desired = np.zeros((world.n_slots, 2))
-        desired[adv] = direction
-        return desired
+        p, v, b = world.pos[adv], world.vel[adv], self.bound
+        away = p[:, None, :] - world.pos[agents][None, :, :]  # (n_adv, n_a, 2)
+        centre = np.sqrt((away**2).sum(-1))
+        nearest = centre.argmin(axis=1)
+        rows = np.arange(len(adv))
+        flee = centre[rows, nearest] < FLEE_RADIUS * b
+        d = np.where(flee[:, None], away[rows, nearest], rng.uniform(-RANDOM_STEP, RANDOM_STEP, size=p.shape))
+        ahead = p + v * DT
+        d = np.where(ahead < -b, -b - p, np.where(ahead > b, b - p, d))
+        goals = np.zeros((world.n_slots, 2))
+        goals[adv] = p + d
+        return goals
 
     def reward(self, world: World) -> float:
         d = world.distance(world.slots(0), world.slots(1))  # (n_a, n_adv)

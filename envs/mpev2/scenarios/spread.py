@@ -3,8 +3,10 @@
 Entity types: ``agent`` (learners, accel 1.5, no max speed, no collisions, radius 0.04) and
 ``target`` (static, non-colliding, radius 0.04). ``t_max = 100``, ``B = 1``.
 
-Reset: agents and targets uniform in ``[-B, B]^2``. Mid-episode: agents enter on the boundary
-square, targets uniformly in the disk of radius 0.8 (reference implementation).
+Reset: agents and targets uniform in ``[-B, B]^2``; the targets' positions are re-drawn (up to
+100 draws) until each overlaps no target placed before it, and so are the agents' among the
+agents. Mid-episode: agents enter on the boundary square, targets uniformly in the disk of
+radius 0.8 (the reference implementation's rule).
 
 Reward per step (paper A3): ``-sum_tar min_a d(a, tar)``.
 
@@ -25,6 +27,7 @@ class Spread(Scenario):
     t_max = 100
     bound = 1.0
     types = (EntityType("agent", radius=0.04, accel=1.5), EntityType("target", radius=0.04, movable=False))
+    overlap_free = (("agent",), ("target",))
 
     def entry_positions(self, type_name: str, n: int, rng: np.random.Generator) -> np.ndarray:
         if type_name == "target":
