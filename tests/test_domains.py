@@ -148,3 +148,67 @@ def test_capacity_default_is_max_over_domains():
     env = mpev2.parallel_env("guard", max_entities={"target": 9})
     assert env.capacity == {"agent": 8, "target": 9}
     assert env.observation_space("agent_0")["entities"].shape == (17, 6)
+
+
+# ---------------------------------------------------------------------------- composition weights
+def test_ff_count_caps_table():
+    caps = mpev2.domains.ff_count_caps("spread")
+    assert caps == {"agent": {1: (0, 0), 2: (0, 1), 3: (1, 1)}, "target": {1: (0, 0), 2: (1, 1), 3: (2, 1)}}
+    adv = mpev2.domains.ff_count_caps("adversary")
+    assert adv["target"] is None and adv["decoy"] is None and adv["adversary"] == caps["target"]
+    assert mpev2.domains.intra_max("spread", "ood1") == {"agent": 2, "target": 0}
+
+
+@pytest.mark.parametrize(
+    "env, weights",
+    [
+        ("spread", {"agent": (1.0, 2.0, 4.0), "target": (1.0, 4.0, 6.0)}),
+        ("guard", {"agent": (1.0, 2.0, 4.0), "target": (1.0, 4.0)}),
+        ("adversary", {"agent": (1.0, 2.0, 4.0), "adversary": (1.0, 4.0, 6.0)}),
+    ],
+)
+def test_flicker_fusion_composition_weights(env, weights):
+    dom = mpev2.parallel_env(env, composition_weights="flicker_fusion").domain
+    assert dict(dom.init_weights) == weights
+    assert not mpev2.parallel_env(env).domain.init_weights
+
+
+def test_composition_weights_sample_reset_counts_within_sampling_error():
+    """Reset compositions drawn with the weights (c_init+1)*(c_intra+1): agents 1:2:4, targets 1:4:6."""
+    env = mpev2.parallel_env("spread", composition_weights="flicker_fusion")
+    n = 4000
+    counts = np.zeros((2, 4))
+    for seed in range(n):
+        env.reset(seed=seed)
+        for l, c in enumerate(env.sim.world.counts):
+            counts[l, c] += 1
+    for l, w in enumerate(((1, 2, 4), (1, 4, 6))):
+        p = np.asarray(w) / sum(w)
+        se = np.sqrt(n * p * (1 - p))
+        assert np.all(np.abs(counts[l, 1:] - n * p) < 4 * se), (counts[l], n * p)
+
+
+def test_uniform_composition_keeps_the_rng_stream():
+    """The default ("uniform") draws exactly what it drew before the option existed."""
+    a, b = mpev2.parallel_env("spread"), mpev2.parallel_env("spread", composition_weights="uniform")
+    for seed in range(20):
+        oa, _ = a.reset(seed=seed)
+        ob, _ = b.reset(seed=seed)
+        assert oa.keys() == ob.keys()
+        np.testing.assert_array_equal(oa["agent_0"]["state"], ob["agent_0"]["state"])
+
+
+@pytest.mark.parametrize("value", ["ff", None, 1])
+def test_bad_composition_weights(value):
+    with pytest.raises(
+        ValueError, match=r"composition_weights=.* is not allowed; allowed: \['uniform', 'flicker_fusion'\]"
+    ):
+        mpev2.parallel_env("spread", composition_weights=value)
+
+
+def test_bad_init_weights():
+    dom = mpev2.Domain("w", init={"agent": (1, 3), "target": 2}, init_weights={"agent": (1.0, 2.0)})
+    with pytest.raises(ValueError, match=r"init_weights\['agent'\].*3 weights > 0"):
+        mpev2.parallel_env("spread", dom)
+    with pytest.raises(ValueError, match="unknown entity type"):
+        mpev2.parallel_env("spread", mpev2.Domain("w", init={"agent": 1, "target": 1}, init_weights={"x": (1,)}))

@@ -349,7 +349,7 @@ class Simulation:
             lo, hi = 0, self.t_max
         events = []  # (step, order, type index, +1 add / -1 leave)
         for l, name in enumerate(w.type_names):
-            n0 = int(rng.integers(dom.init[name][0], dom.init[name][1] + 1))
+            n0 = dom.sample_init(name, rng)
             w.spawn(l, sc.init_positions(name, n0, rng), step=-1)
             n_in = int(rng.integers(dom.intra[name][0], dom.intra[name][1] + 1))
             n_out = int(rng.integers(dom.leave[name][0], dom.leave[name][1] + 1))

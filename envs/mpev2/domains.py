@@ -1,9 +1,17 @@
-"""Entity compositions per environment and domain (SPEC.md section 3, paper appendix A).
+"""Entity compositions per environment and domain (the paper's appendix A tables).
 
 A :class:`Domain` says, for every entity type of an env, how many entities exist at reset
 (``init``), how many are added during the episode (``intra``) and how many leave during the
 episode (``leave``; zero in all of the paper's benchmarks). Each count is an inclusive integer
-range ``(lo, hi)`` sampled uniformly once per episode.
+range ``(lo, hi)`` sampled once per episode: uniformly, except that ``init_weights`` (optional,
+per type: one weight per value of the ``init`` range) weights the reset count.
+
+Composition weights (:data:`COMPOSITION_WEIGHTS`, the env option ``composition_weights``):
+``"uniform"`` (default) samples every count uniformly; ``"flicker_fusion"`` weights the reset
+count ``n`` of every type by ``(c_init + 1) * (c_intra + 1)`` from FlickerFusion's per-episode
+dropout cap table (:func:`ff_count_caps`), as the reference code trains FlickerFusion (agents
+1:2:4 for ``n = 1, 2, 3``; the other dropped type 1:4:6; Guard's targets 1:4; a type that is never
+dropped, or a count outside the table, weighs 1).
 
 Every added (or leaving) entity gets its own independent event step, uniform in
 ``[0, t_max)`` during training and in ``[10, t_max - 10)`` at evaluation. The entity takes
@@ -20,6 +28,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
+
+import numpy as np
 
 Range = tuple[int, int]
 
@@ -39,6 +49,26 @@ ENTITY_TYPES: Mapping[str, tuple[str, ...]] = MappingProxyType(
 )
 
 
+#: FlickerFusion's per-episode dropout cap table of the reference code, by role:
+#: ``n_reset -> (c_init, c_intra)`` (``n_reset``: entities of the type at the episode's reset,
+#: agents including the observing agent).
+FF_CAPS_AGENT: Mapping[int, tuple[int, int]] = MappingProxyType({1: (0, 0), 2: (0, 1), 3: (1, 1)})
+FF_CAPS_OTHER: Mapping[int, tuple[int, int]] = MappingProxyType({1: (0, 0), 2: (1, 1), 3: (2, 1)})
+#: The types FlickerFusion drops per env besides the agents (Adversary's targets and decoys never).
+FF_DROPPED_OTHER: Mapping[str, str] = MappingProxyType(
+    {
+        "spread": "target",
+        "tag": "adversary",
+        "adversary": "adversary",
+        "guard": "target",
+        "repel": "adversary",
+        "hunt": "adversary",
+    }
+)
+#: Allowed values of the env option ``composition_weights``.
+COMPOSITION_WEIGHTS: tuple[str, ...] = ("uniform", "flicker_fusion")
+
+
 def _range(value: int | Range, *, what: str) -> Range:
     lo, hi = (value, value) if isinstance(value, int) else tuple(value)
     if not (isinstance(lo, int) and isinstance(hi, int)) or lo < 0 or hi < lo:
@@ -56,16 +86,19 @@ class Domain:
         intra: entities added during the episode, per type name (missing types: 0).
         leave: entities removed during the episode, per type name (missing types: 0). At least
             one entity of every type always stays, so ``leave.hi < init.lo`` is required.
+        init_weights: per type name, one weight > 0 per value ``lo..hi`` of its ``init`` range: the
+            reset count is drawn with these relative weights (missing types: uniformly).
     """
 
     name: str
     init: Mapping[str, Range]
     intra: Mapping[str, Range] = field(default_factory=dict)
     leave: Mapping[str, Range] = field(default_factory=dict)
+    init_weights: Mapping[str, tuple[float, ...]] = field(default_factory=dict)
 
     def validated(self, types: tuple[str, ...]) -> Domain:
         """Return a copy with every type filled in and checked against ``types``."""
-        for part in ("init", "intra", "leave"):
+        for part in ("init", "intra", "leave", "init_weights"):
             unknown = set(getattr(self, part)) - set(types)
             if unknown:
                 raise ValueError(
@@ -86,7 +119,43 @@ class Domain:
                     f"Domain {self.name!r}: leave[{t!r}]={leave[t]} must stay below init[{t!r}] lo="
                     f"{init[t][0]} so that at least one {t} is always present"
                 )
-        return Domain(self.name, init, intra, leave)
+        weights = {}
+        for t, w in self.init_weights.items():
+            lo, hi = init[t]
+            try:
+                w = tuple(float(x) for x in w)
+            except (TypeError, ValueError) as err:
+                raise ValueError(f"Domain {self.name!r}: init_weights[{t!r}] must be a sequence of numbers") from err
+            if len(w) != hi - lo + 1 or any(not x > 0 for x in w):
+                raise ValueError(
+                    f"Domain {self.name!r}: init_weights[{t!r}]={w} must be {hi - lo + 1} weights > 0, one per "
+                    f"init count {lo}..{hi}"
+                )
+            weights[t] = w
+        return Domain(self.name, init, intra, leave, weights)
+
+    def sample_init(self, entity_type: str, rng: np.random.Generator) -> int:
+        """The reset count of ``entity_type``: uniform on ``init``, or weighted by ``init_weights``."""
+        lo, hi = self.init[entity_type]
+        w = self.init_weights.get(entity_type)
+        if w is None:
+            return int(rng.integers(lo, hi + 1))
+        p = np.asarray(w) / sum(w)
+        return lo + int(rng.choice(len(p), p=p))
+
+    def with_composition_weights(self, env: str, scheme: str) -> Domain:
+        """This domain with the reset-count weights of ``scheme`` (:data:`COMPOSITION_WEIGHTS`)."""
+        if scheme not in COMPOSITION_WEIGHTS:
+            raise ValueError(f"composition_weights={scheme!r} is not allowed; allowed: {list(COMPOSITION_WEIGHTS)}")
+        if scheme == "uniform":
+            return Domain(self.name, self.init, self.intra, self.leave)
+        caps = ff_count_caps(env)
+        weights = {
+            t: tuple(float((c[0] + 1) * (c[1] + 1)) for c in (table.get(n, (0, 0)) for n in range(lo, hi + 1)))
+            for t, (lo, hi) in self.init.items()
+            if (table := caps.get(t)) is not None
+        }
+        return Domain(self.name, self.init, self.intra, self.leave, weights).validated(ENTITY_TYPES[env])
 
     def max_spawned(self, entity_type: str) -> int:
         """Most entities of a type that can ever exist in one episode (slot capacity)."""
@@ -103,7 +172,7 @@ def _two_type(other: str, *, other_in: Range, other_ood: int, agents_ood1: Range
 
 _ADVERSARY_INIT_OOD = {"agent": 5, "adversary": 5, "target": (1, 2), "decoy": (1, 2)}
 
-#: ``DOMAIN_TABLE[env][domain]`` -> :class:`Domain`, exactly SPEC.md section 3.
+#: ``DOMAIN_TABLE[env][domain]`` -> :class:`Domain`, exactly the paper's appendix A tables.
 DOMAIN_TABLE: Mapping[str, Mapping[str, Domain]] = MappingProxyType(
     {
         "spread": _two_type("target", other_in=(1, 3), other_ood=5, agents_ood1=(1, 2)),
@@ -147,6 +216,19 @@ def n_train(env: str) -> dict[str, int]:
     """In-domain maximum number of entities per type (``N_train`` of FlickerFusion)."""
     dom = get_domain(env, "in_domain")
     return {t: dom.max_spawned(t) for t in ENTITY_TYPES[env]}
+
+
+def ff_count_caps(env: str) -> dict[str, Mapping[int, tuple[int, int]] | None]:
+    """FlickerFusion's cap table per type of ``env``: ``n_reset -> (c_init, c_intra)``, or None for a
+    type that is never dropped (Adversary's targets and decoys)."""
+    other = FF_DROPPED_OTHER[check_env(env)]
+    return {t: FF_CAPS_AGENT if t == "agent" else FF_CAPS_OTHER if t == other else None for t in ENTITY_TYPES[env]}
+
+
+def intra_max(env: str, domain: str | Domain) -> dict[str, int]:
+    """Most entities of every type that ``domain`` adds during an episode (``intra.hi``)."""
+    dom = get_domain(env, domain)
+    return {t: dom.intra[t][1] for t in ENTITY_TYPES[env]}
 
 
 def default_capacity(env: str) -> dict[str, int]:

@@ -1,7 +1,7 @@
 """MPEv2 as a PettingZoo ``ParallelEnv`` with a dynamic agent set.
 
 ``mpev2.parallel_env(env, domain="in_domain", *, evaluation=False, render_mode=None,
-max_entities=None)``:
+max_entities=None, composition_weights="uniform")``:
 
 - ``env``: one of ``mpev2.ENVS``; ``domain``: one of ``mpev2.DOMAINS`` or a custom
   :class:`mpev2.Domain` (e.g. with entities that leave).
@@ -10,6 +10,10 @@ max_entities=None)``:
 - ``max_entities``: slot capacity, ``None`` (maximum over the env's domains, so one run can be
   trained in-domain and evaluated OOD with the same shapes), an int for every type, or a
   mapping ``{type_name: slots}`` (types left out keep the default).
+- ``composition_weights``: ``"uniform"`` (every reset count equally likely) or
+  ``"flicker_fusion"`` (the reset count ``n`` of every type weighted by ``(c_init + 1) *
+  (c_intra + 1)`` of FlickerFusion's cap table, as the reference code samples FlickerFusion's
+  training episodes; see :mod:`mpev2.domains`).
 
 Agents are ``"agent_0" ... "agent_{cap-1}"`` (``possible_agents``), numbered in order of
 appearance; ids are never reused. An agent added at step ``t`` appears in the observations that
@@ -79,9 +83,10 @@ class MPEv2ParallelEnv(ParallelEnv):
         evaluation: bool = False,
         render_mode: str | None = None,
         max_entities: int | Mapping[str, int] | None = None,
+        composition_weights: str = "uniform",
     ) -> None:
         check_env(env)
-        dom = get_domain(env, domain)
+        dom = get_domain(env, domain).with_composition_weights(env, composition_weights)
         if render_mode is not None and render_mode not in RENDER_MODES:
             raise ValueError(f"Unknown render_mode {render_mode!r}; allowed: {[None, *RENDER_MODES]}")
         if not isinstance(evaluation, bool):
@@ -186,14 +191,14 @@ class MPEv2ParallelEnv(ParallelEnv):
 
 
 #: Keyword arguments of :func:`parallel_env` (and config keys of the RLlib env, with ``seed``).
-ENV_KWARGS = ("evaluation", "render_mode", "max_entities")
+ENV_KWARGS = ("evaluation", "render_mode", "max_entities", "composition_weights")
 
 
 def parallel_env(env: str, domain: str | Domain = "in_domain", **kwargs: Any) -> MPEv2ParallelEnv:
     """Make a PettingZoo ``ParallelEnv`` for ``env`` in ``domain`` (see module docstring).
 
-    Keyword arguments: ``evaluation``, ``render_mode``, ``max_entities``; anything else is a
-    ``ValueError`` that names it.
+    Keyword arguments: ``evaluation``, ``render_mode``, ``max_entities``, ``composition_weights``;
+    anything else is a ``ValueError`` that names it.
     """
     unknown = sorted(set(kwargs) - set(ENV_KWARGS))
     if unknown:

@@ -4,7 +4,8 @@
 
 - ``env``: one of ``mpev2.ENVS``; ``domain``: one of ``mpev2.DOMAINS`` (default ``"in_domain"``)
   or a :class:`mpev2.Domain`;
-- ``evaluation`` (bool), ``max_entities``, ``render_mode``: as in :func:`mpev2.parallel_env`;
+- ``evaluation`` (bool), ``max_entities``, ``render_mode``, ``composition_weights``: as in
+  :func:`mpev2.parallel_env`;
 - ``seed``: base seed. The first ``reset()`` without a seed uses
   ``seed + 1000 * worker_index + vector_index``. RLlib's new-stack env runners give every
   sub-env of one runner ``vector_index`` 0, so with several envs per runner also set
