@@ -11,7 +11,9 @@ than the one it was trained on, and to carry over its shape-fixing env settings
 (``SHAPE_ENV_CONFIG_KEYS``: ``max_entities``), see :func:`evaluation_env_config`.
 
 The same loop backs ``QMIX.evaluate()``. An optional ``obs_transform(obs_batch, rng)`` runs on
-the stacked observations before the module (FlickerFusion's entity dropout plugs in here).
+the stacked observations before the module (FlickerFusion's entity dropout plugs in here); if it
+has a ``start_episode()`` method, that is called after every reset (per-episode state, e.g. the
+"without DA" rule's one count per episode).
 """
 
 from __future__ import annotations
@@ -126,15 +128,40 @@ def dropout_layout(checkpoint: str | os.PathLike, module: RLModule, env: str) ->
     return caps, list(n_train)
 
 
-def flicker_fusion_transform(checkpoint: str | os.PathLike, module: RLModule, env: str) -> ObsTransform | None:
-    """FlickerFusion's evaluation dropout if the checkpoint was trained with it, else None."""
-    from rllib_ff.connectors import entity_dropout_obs_transform
+def mpev2_dropout_transform(
+    caps: list[int],
+    n_train: list[int],
+    env: str,
+    domain: Any,
+    mode: str = "domain_aware",
+    *,
+    explore: bool = False,
+    train_draw: str = "episode",
+) -> ObsTransform:
+    """EntityDropout's ``obs_transform`` for MPEv2 ``env`` in ``domain``: its cap table (targets and
+    decoys never dropped) and the domain's intra maximum (the "without DA" rule's ``n_max``)."""
+    from rllib_ff.connectors import entity_dropout_obs_transform, mpev2_count_caps, mpev2_intra_max
 
+    return entity_dropout_obs_transform(
+        caps,
+        n_train,
+        mode,
+        explore=explore,
+        train_draw=train_draw,
+        count_caps=mpev2_count_caps(env),
+        intra_max=mpev2_intra_max(env, domain),
+    )
+
+
+def flicker_fusion_transform(
+    checkpoint: str | os.PathLike, module: RLModule, env: str, domain: Any = "in_domain"
+) -> ObsTransform | None:
+    """FlickerFusion's evaluation dropout in ``domain`` if the checkpoint was trained with it, else None."""
     ff = (checkpoint_config(checkpoint) or {}).get("flicker_fusion_config") or {}
     if not ff.get("enabled"):
         return None
     caps, n_train = dropout_layout(checkpoint, module, env)
-    return entity_dropout_obs_transform(caps, n_train, ff.get("mode", "domain_aware"), explore=False)
+    return mpev2_dropout_transform(caps, n_train, env, domain, ff.get("mode", "domain_aware"), explore=False)
 
 
 def count_parameters(module: RLModule) -> int:
@@ -189,6 +216,9 @@ def run_episodes(
     returns = []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
+        start_episode = getattr(obs_transform, "start_episode", None)
+        if start_episode is not None:
+            start_episode()
         if frames is not None:
             frames.append(env.render())
         hidden: dict[str, dict[str, torch.Tensor]] = {}
@@ -245,7 +275,7 @@ def evaluate(
     module = load_agent_module(checkpoint)
     env_config = evaluation_env_config(checkpoint, env, domain)
     if obs_transform is None:
-        obs_transform = flicker_fusion_transform(checkpoint, module, env)
+        obs_transform = flicker_fusion_transform(checkpoint, module, env, domain)
 
     def factory() -> Any:
         return mpev2.MPEv2Env(env_config)
@@ -271,7 +301,7 @@ def render_episode(
     module = load_agent_module(checkpoint)
     env_config = {**evaluation_env_config(checkpoint, env, domain), "render_mode": "rgb_array"}
     if obs_transform is None:
-        obs_transform = flicker_fusion_transform(checkpoint, module, env)
+        obs_transform = flicker_fusion_transform(checkpoint, module, env, domain)
     frames: list[np.ndarray] = []
     run_episodes(
         module, lambda: mpev2.MPEv2Env(env_config), episodes=1, seed=seed, obs_transform=obs_transform, frames=frames

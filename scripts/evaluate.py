@@ -6,10 +6,14 @@
 Each domain runs ``--episodes`` episodes with ``rllib_ff.evaluate`` (the agent RLModule alone,
 the evaluation entry window, episode ``i`` reset with seed ``seed + i``). Prints one row per
 domain (team return mean +- std, min, max, episodes, parameters) and writes ``--out`` atomically
-(temp file + rename) as JSON. ``--dropout`` (default ``auto``: FlickerFusion checkpoints get their
-evaluation-time dropout, others none) overrides the entity dropout in front of the agent network
-for analysis: ``none``, ``domain_aware`` / ``uniform`` (that evaluation rule, for any checkpoint)
-or ``train`` (the training-time draw of paper Algorithm 1)::
+(temp file + rename) as JSON. The parameter column is the agent network's parameter count: one
+module for every domain, so it is equal across domains (plain QMIX-MLP reads every capacity slot,
+FlickerFusion-MLP ``N_train`` rows per type, so their counts differ). ``--dropout`` (default
+``auto``: FlickerFusion checkpoints get their evaluation-time dropout, others none) overrides the
+entity dropout in front of the agent network for analysis: ``none``, ``domain_aware`` /
+``uniform`` (that evaluation rule in each domain, for any checkpoint), ``train`` (FlickerFusion's
+training draw, counts per episode from the cap table) or ``train_step`` (the paper's Algorithm 1
+text: a fresh count every step)::
 
     {"checkpoint": ..., "env": ..., "episodes": ..., "seed": ..., "dropout": ...,
      "results": {<domain>: {"team_return_mean": ..., "team_return_std": ..., "team_return_min": ...,
@@ -29,10 +33,17 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import mpev2
 
-from rllib_ff.evaluation import EvalResult, agent_module_path, dropout_layout, evaluate, load_agent_module
+from rllib_ff.evaluation import (
+    EvalResult,
+    agent_module_path,
+    dropout_layout,
+    evaluate,
+    load_agent_module,
+    mpev2_dropout_transform,
+)
 from rllib_ff.experiment import atomic_write_text
 
-DROPOUT_CHOICES = ("auto", "none", "domain_aware", "uniform", "train")
+DROPOUT_CHOICES = ("auto", "none", "domain_aware", "uniform", "train", "train_step")
 HEADER = ("domain", "team return mean +- std", "min", "max", "episodes", "parameters")
 
 
@@ -49,18 +60,17 @@ def parse_domains(value: str) -> list[str]:
     return domains
 
 
-def dropout_transform(checkpoint: str, env: str, dropout: str) -> Any:
-    """The ``obs_transform`` for ``--dropout`` (None = ``evaluate``'s default, or no transform)."""
+def dropout_transform(checkpoint: str, env: str, dropout: str, domain: str = "in_domain") -> Any:
+    """The ``obs_transform`` for ``--dropout`` in ``domain`` (None = ``evaluate``'s default, or no transform)."""
     if dropout == "auto":
         return None
     if dropout == "none":
         return lambda obs, rng: obs
-    from rllib_ff.connectors import entity_dropout_obs_transform
-
     caps, n_train = dropout_layout(checkpoint, load_agent_module(checkpoint), env)
-    if dropout == "train":
-        return entity_dropout_obs_transform(caps, n_train, "domain_aware", explore=True)
-    return entity_dropout_obs_transform(caps, n_train, dropout, explore=False)
+    if dropout in ("train", "train_step"):
+        draw = "step" if dropout == "train_step" else "episode"
+        return mpev2_dropout_transform(caps, n_train, env, domain, explore=True, train_draw=draw)
+    return mpev2_dropout_transform(caps, n_train, env, domain, dropout, explore=False)
 
 
 def positive_int(value: str) -> int:
@@ -110,7 +120,8 @@ def main(argv: list[str] | None = None) -> int:
         default="auto",
         help="entity dropout before the agent network: auto = FlickerFusion's evaluation dropout for FF "
         "checkpoints, none otherwise; none; domain_aware / uniform = that evaluation dropout for any "
-        "checkpoint; train = the training-time draw (paper Algorithm 1), for analysis",
+        "checkpoint; train = FlickerFusion's training draw (per-episode counts); train_step = the paper's "
+        "Algorithm 1 text (a fresh count every step), for analysis",
     )
     args = p.parse_args(argv)
     try:
@@ -118,9 +129,15 @@ def main(argv: list[str] | None = None) -> int:
     except FileNotFoundError as e:
         p.error(f"--checkpoint: {e}")
 
-    transform = dropout_transform(args.checkpoint, args.env, args.dropout)
     results = [
-        evaluate(args.checkpoint, args.env, d, episodes=args.episodes, seed=args.seed, obs_transform=transform)
+        evaluate(
+            args.checkpoint,
+            args.env,
+            d,
+            episodes=args.episodes,
+            seed=args.seed,
+            obs_transform=dropout_transform(args.checkpoint, args.env, args.dropout, d),
+        )
         for d in args.domains
     ]
     dropout = "" if args.dropout == "auto" else f", dropout {args.dropout}"

@@ -170,11 +170,15 @@ def ff_layout(env_name: str) -> tuple[list[int], list[int]]:
 def make_ff_flatten_connector(
     env: Any = None, spaces: Any = None, device: Any = None, *, env_name: str, mode: str, seed: int | None
 ) -> list[Any]:
-    """EntityDropout (N_train and slot layout of MPEv2 ``env_name``) then :class:`FlattenEntityObs`."""
-    from rllib_ff.connectors import EntityDropout
+    """EntityDropout (N_train, slot layout and cap table of MPEv2 ``env_name``; the default per-episode
+    training draw) then :class:`FlattenEntityObs`."""
+    from rllib_ff.connectors import EntityDropout, mpev2_count_caps
 
     caps, ntr = ff_layout(env_name)
-    return [EntityDropout(type_caps=caps, n_train=ntr, mode=mode, seed=seed), FlattenEntityObs()]
+    return [
+        EntityDropout(type_caps=caps, n_train=ntr, mode=mode, count_caps=mpev2_count_caps(env_name), seed=seed),
+        FlattenEntityObs(),
+    ]
 
 
 def map_to_shared(agent_id: Any, episode: Any = None, **kwargs: Any) -> str:
@@ -203,17 +207,21 @@ def build_ppo_config(
     stale editable install can import it as a namespace package, skipping that). ``seed`` seeds RLlib
     (torch, env runners' first resets) and the env config. ``num_env_runners=0`` samples in the
     driver process. ``flicker_fusion`` (``"domain_aware"`` | ``"uniform"``) puts FlickerFusion's
-    :class:`rllib_ff.connectors.EntityDropout` in front of the flattening piece: the paper's
-    "universal plug-in", with no parameters added.
+    :class:`rllib_ff.connectors.EntityDropout` in front of the flattening piece (the paper's
+    "universal plug-in", with no parameters added) and samples the training episodes' reset
+    compositions with FlickerFusion's weights (env option ``composition_weights``).
     """
     check_env(env)
     mpev2.register_rllib_envs()
     connector = make_flatten_connector
+    env_config: dict[str, Any] = {_CFG_DOMAIN: domain, _CFG_SEED: seed}
     if flicker_fusion is not None:
         connector = functools.partial(make_ff_flatten_connector, env_name=env, mode=flicker_fusion, seed=seed)
+        # FlickerFusion's training episodes: reset compositions weighted as the reference code does.
+        env_config["composition_weights"] = "flicker_fusion"
     return (
         PPOConfig()
-        .environment(ENV_ID.format(env), env_config={_CFG_DOMAIN: domain, _CFG_SEED: seed})
+        .environment(ENV_ID.format(env), env_config=env_config)
         .env_runners(
             num_env_runners=num_env_runners,
             num_envs_per_env_runner=num_envs_per_runner,
@@ -327,9 +335,9 @@ def evaluate_team_returns(
     module = shared_module(algo_or_module)
     transform, rng = None, np.random.default_rng(seed)
     if flicker_fusion is not None:
-        from rllib_ff.connectors import entity_dropout_obs_transform
+        from rllib_ff.evaluation import mpev2_dropout_transform
 
-        transform = entity_dropout_obs_transform(*ff_layout(env), mode=flicker_fusion, explore=False)
+        transform = mpev2_dropout_transform(*ff_layout(env), env, domain, flicker_fusion, explore=False)
     rl_env = mpev2.MPEv2Env(
         {
             _CFG_ENV: env,
@@ -342,6 +350,8 @@ def evaluate_team_returns(
     returns: list[float] = []
     for _ in range(episodes):
         obs, infos = rl_env.reset()
+        if transform is not None:
+            transform.start_episode()  # per-episode state (the "without DA" rule's count)
         team_return = 0.0
         while True:
             actions = greedy_actions(module, obs, obs_transform=transform, rng=rng)
