@@ -369,8 +369,10 @@ def block_counts(o: dict, key: str) -> np.ndarray:
 
 def run_envs_like_rllib(connector, *, n_envs: int, n_episodes: int, explore: bool, domain="in_domain", seed=0):
     """``n_envs`` MPEv2 Spread envs stepped in lockstep with random actions, the connector called as
-    RLlib's runner calls it (all ongoing episodes after every step, a separate call with the finished
-    ones); returns the finished episodes and the most episodes the piece tracked at once."""
+    RLlib 2.60's ``MultiAgentEnvRunner`` calls it: all ongoing episodes after every step, a separate
+    call with the finished ones, and a finished env's new episode passed once EMPTY (its reset
+    observation arrives with the next vector step); returns the finished episodes and the most
+    episodes the piece tracked at once."""
     import mpev2
     from ray.rllib.env.multi_agent_episode import MultiAgentEpisode
 
@@ -379,7 +381,7 @@ def run_envs_like_rllib(connector, *, n_envs: int, n_episodes: int, explore: boo
         mpev2.MPEv2Env({"env": "spread", "domain": domain, "composition_weights": "flicker_fusion"})
         for _ in range(n_envs)
     ]
-    ongoing, done, most = [], [], 0
+    ongoing, done, most, pending = [], [], 0, {}
     for i, env in enumerate(envs):
         obs, infos = env.reset(seed=seed * 1000 + i)
         ongoing.append(MultiAgentEpisode())
@@ -389,6 +391,10 @@ def run_envs_like_rllib(connector, *, n_envs: int, n_episodes: int, explore: boo
         finished = []
         for i, env in enumerate(envs):
             ep = ongoing[i]
+            if i in pending:  # the vector env's autoreset: the reset observation comes one step later
+                ep.add_env_reset(observations=pending[i][0], infos=pending[i][1])
+                del pending[i]
+                continue
             actions = {a: int(rng.integers(5)) for a in ep.get_agents_to_act()}
             obs, rewards, terms, truncs, infos = env.step(actions)
             ep.add_env_step(
@@ -396,9 +402,8 @@ def run_envs_like_rllib(connector, *, n_envs: int, n_episodes: int, explore: boo
             )
             if ep.is_done:
                 finished.append(ep)
-                obs, infos = env.reset()
+                pending[i] = env.reset()
                 ongoing[i] = MultiAgentEpisode()
-                ongoing[i].add_env_reset(observations=obs, infos=infos)
         if finished:
             connector(rl_module=None, batch={}, episodes=finished, explore=explore, shared_data={})
             done += finished
@@ -442,6 +447,9 @@ def test_connector_episode_draw_over_many_envs(n_envs):
         assert all(len(v) == 1 for v in by_composition.values()), by_composition
         changed_composition += len(by_composition) > 1
     assert changed_composition > 0, "entries must have changed some compositions"
+    # Every episode got its draws at its reset observation (not at the empty call before it).
+    full_view = [np.all(p == v) for ep in episodes for aid, p, v in per_step_counts(ep) if aid == "agent_0"]
+    assert np.mean(full_view) < 0.5, np.mean(full_view)
 
 
 def test_connector_without_da_rule_per_episode():

@@ -18,9 +18,9 @@ droppable rows are dropped, chosen uniformly without replacement, freshly for ev
 every step ("flicker"). Types whose ``count_caps[l]`` is None are never dropped (MPEv2:
 Adversary's targets and decoys).
 
-Per episode, at the first observation of the episode the piece sees, it records ``n_reset[l]``
-(the present rows of block ``l`` there, the most over the episode's agents) and draws, once per
-episode and type, shared by every agent of the episode:
+Per episode, at the first observation of the episode the piece sees (its reset observation), it
+records ``n_reset[l]`` (the present rows of block ``l`` there, the most over the episode's agents)
+and draws, once per episode and type, shared by every agent of the episode:
 
 - ``d0 ~ U{0..c_init}``, ``d1 ~ U{0..c_intra}`` with ``(c_init, c_intra) = count_caps[l][n_reset[l]]``
   (``(0, 0)`` for an ``n_reset`` outside the table);
@@ -354,8 +354,8 @@ def entity_dropout_obs_transform(
 class _Episode:
     """What :class:`EntityDropout` keeps per episode."""
 
-    draws: np.ndarray  # [4, L]
     last_call: int
+    draws: np.ndarray | None = None  # [4, L], drawn at the first call with observations
     done: bool = False
     #: agent id -> id() of the observation the piece last wrote back there.
     written: dict[Any, int] = field(default_factory=dict)
@@ -424,12 +424,11 @@ class EntityDropout(ConnectorV2):
         # agent did not step since, e.g. it left). Cheaper than RLlib's env-step lookup
         # (``MultiAgentEpisode.get_observations(-1)``), and a left agent's final observation is
         # dropped once, not again at every later step.
-        records, fresh, rows = [], [], []  # rows: (record index, agent id, agent episode, obs)
+        records, rows = [], []  # rows: (record index, agent id, agent episode, obs)
         for episode in episodes:
             rec = self._episodes.get(episode.id_)
             if rec is None:
-                rec = self._episodes[episode.id_] = _Episode(draws=np.zeros((4, layout.n_types), np.int64), last_call=0)
-                fresh.append(len(records))
+                rec = self._episodes[episode.id_] = _Episode(last_call=0)
             rec.last_call = self._calls
             pairs = [(None, episode)] if isinstance(episode, SingleAgentEpisode) else episode.agent_episodes.items()
             for agent_id, sa in pairs:
@@ -442,6 +441,9 @@ class EntityDropout(ConnectorV2):
             mask = np.stack([r[3][Keys.ENTITY_MASK] for r in rows])
             n_present = layout.present_counts(mask)
             of_record = np.array([r[0] for r in rows])
+            # An episode's draws are made at its first call with observations (RLlib passes a new
+            # episode once empty, before the vector env's reset observation is added to it).
+            fresh = sorted({int(i) for i in of_record if records[i].draws is None})
             if fresh:
                 # n_reset: the episode's first observation, the most present rows over its agents.
                 n_reset = np.zeros((len(records), layout.n_types), dtype=np.int64)
