@@ -1,9 +1,13 @@
 """Per-env QMIX defaults, per-(env, method) sweep configs and the method registry.
 
 Defaults, ``tune_configs/defaults/<env>.yaml``: ``budget`` (``total_env_steps``,
-``test_interval``, ``test_episodes``), ``common`` (QMIXConfig attributes for both backbones) and
-``mlp`` / ``attention`` (per-backbone values). ``METHODS`` is the one registry of method names:
-method -> QMIXConfig overrides.
+``test_interval``, ``test_episodes``), ``common`` (QMIXConfig attributes for both backbones),
+``mlp`` / ``attention`` (per-backbone values) and one section per method of
+:data:`METHOD_SECTIONS` (``qmix_mlp``, ``ff_mlp``, ``qmix_attention``, ``ff_attention``) with the
+per-(env, method) values of the reference configs (``epsilon``, ``lr``, ``rnn_input_dim``,
+``rnn_hidden_dim``); a ``*_noda`` method uses its FlickerFusion method's section
+(:func:`defaults_section`). A method's values are ``{**common, **<backbone>, **<method section>}``.
+``METHODS`` is the one registry of method names: method -> QMIXConfig overrides.
 
 Sweeps, ``tune_configs/<env>/<method>.yaml`` (:func:`load_sweep_config`), exactly the keys
 :data:`SWEEP_KEYS`:
@@ -39,7 +43,9 @@ import yaml
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "tune_configs"
 DEFAULTS_DIR = CONFIG_DIR / "defaults"
-SECTIONS = ("budget", "common", "mlp", "attention")
+#: The per-method sections of a defaults file (the ``*_noda`` methods use their FF method's).
+METHOD_SECTIONS = ("qmix_mlp", "ff_mlp", "qmix_attention", "ff_attention")
+SECTIONS = ("budget", "common", "mlp", "attention", *METHOD_SECTIONS)
 BUDGET_KEYS = ("total_env_steps", "test_interval", "test_episodes")
 #: Keys that go to ``.env_runners()`` rather than ``.training()``.
 RUNNER_KEYS = ("num_envs_per_env_runner",)
@@ -68,6 +74,12 @@ def check_method(method: str) -> Mapping[str, Any]:
     if method not in METHODS:
         raise ValueError(f"Unknown method {method!r}; allowed: {list(METHODS)}")
     return METHODS[method]
+
+
+def defaults_section(method: str) -> str:
+    """The defaults-file section holding ``method``'s per-method values (``*_noda``: its FF method's)."""
+    check_method(method)
+    return method.removesuffix("_noda")
 
 
 def load_yaml(path: Path) -> dict[str, Any]:
@@ -100,7 +112,7 @@ def load_defaults(env: str) -> dict[str, dict[str, Any]]:
         raise ValueError(f"{path}: unknown section(s) {sorted(unknown)}; allowed: {list(SECTIONS)}")
     budget = check_budget(str(path), data.get("budget"))
     allowed = settable_keys()
-    for section in ("common", "mlp", "attention"):
+    for section in SECTIONS[1:]:
         for key in data.get(section) or {}:
             if key not in allowed:
                 raise ValueError(f"{path}: {section}.{key} is not a QMIXConfig training/env-runner field")
@@ -111,7 +123,7 @@ def training_overrides(env: str, method: str) -> dict[str, Any]:
     """QMIXConfig ``training()`` / env-runner values for ``env`` and ``method``."""
     method_cfg = dict(check_method(method))
     d = load_defaults(env)
-    return {**d["common"], **d[method_cfg["backbone"]], **method_cfg}
+    return {**d["common"], **d[method_cfg["backbone"]], **d[defaults_section(method)], **method_cfg}
 
 
 # ---------------------------------------------------------------------------- sweep configs

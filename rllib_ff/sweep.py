@@ -53,7 +53,8 @@ REPORT_KEYS = (ENV_STEPS, TRAIN_RETURN, EVAL_RETURN, NODE_ID)
 #: ``--smoke``: a budget and fixed values small enough to check the whole pipeline in a minute.
 SMOKE_BUDGET = {"total_env_steps": 800, "test_interval": 400, "test_episodes": 2}
 SMOKE_FIXED = {
-    "hidden_dim": 16,
+    "rnn_input_dim": 16,
+    "rnn_hidden_dim": 16,
     "num_envs_per_env_runner": 2,
     "train_batch_size": 2,
     "mixing_embed_dim": 8,

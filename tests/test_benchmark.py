@@ -39,7 +39,7 @@ GOOD_PLAN = {
     "seeds": [0, 1],
     "budget": {"total_env_steps": 800, "test_interval": 400, "test_episodes": 2},
     "eval": {"episodes": 3, "seed": 50000},
-    "overrides": {"hidden_dim": 16},
+    "overrides": {"rnn_hidden_dim": 16},
 }
 
 
@@ -223,7 +223,7 @@ def test_good_plan(tmp_path: Path) -> None:
     plan = bm.load_plan(write_plan(tmp_path, GOOD_PLAN))
     assert plan.envs == ("spread",) and plan.methods == ("qmix_mlp", "ff_mlp") and plan.seeds == (0, 1)
     assert plan.budget("spread") == bm.Budget(800, 400, 2)
-    assert plan.evaluation == bm.EvalSpec(3, 50000) and dict(plan.overrides) == {"hidden_dim": 16}
+    assert plan.evaluation == bm.EvalSpec(3, 50000) and dict(plan.overrides) == {"rnn_hidden_dim": 16}
     assert plan.runs() == [
         ("spread", "qmix_mlp", 0),
         ("spread", "ff_mlp", 0),
@@ -313,7 +313,8 @@ def test_write_reports_from_fake_runs(tmp_path: Path) -> None:
 
 # ====================================================================== end to end
 TINY_OVERRIDES = {
-    "hidden_dim": 16,
+    "rnn_input_dim": 16,
+    "rnn_hidden_dim": 16,
     "mixing_embed_dim": 8,
     "hypernet_embed_dim": 16,
     "num_envs_per_env_runner": 2,

@@ -1,9 +1,10 @@
 """The per-env defaults (``tune_configs/defaults/<env>.yaml``) and ``rllib_ff.configs``.
 
 Every file loads, covers exactly ``mpev2.ENVS``, uses only QMIXConfig fields, keeps ``common``
-at QMIXConfig's code defaults (except the per-env ``epsilon`` / ``num_envs_per_env_runner``),
-documents every key with a comment, and builds a config that validates for every method. Bad
-input (unknown method, unknown key) is a ValueError that names the file and the field.
+at QMIXConfig's code defaults (except the per-env ``num_envs_per_env_runner``), holds the reference
+configs' per-(env, method) values (:data:`REFERENCE`), documents every key with a comment, and
+builds a config that validates for every method. Bad input (unknown method, unknown key) is a
+ValueError that names the file and the field.
 """
 
 from __future__ import annotations
@@ -23,13 +24,82 @@ from mpev2 import register_rllib_envs
 from ray.tune.registry import ENV_CREATOR, _global_registry
 
 import rllib_ff.configs as configs
-from rllib_ff.configs import BUDGET_KEYS, DEFAULTS_DIR, FLICKER_FUSION, METHODS, SECTIONS, load_defaults
+from rllib_ff.configs import (
+    BUDGET_KEYS,
+    DEFAULTS_DIR,
+    FLICKER_FUSION,
+    METHOD_SECTIONS,
+    METHODS,
+    SECTIONS,
+    defaults_section,
+    load_defaults,
+)
 from rllib_ff.experiment import RUNNER_KEYS, build_config
 from rllib_ff.qmix.qmix import QMIXConfig
 
 #: Keys of `common` that may differ per env from QMIXConfig's code defaults.
-PER_ENV_KEYS = {"epsilon", "num_envs_per_env_runner"}
-MODEL_SECTIONS = ("common", "mlp", "attention")
+PER_ENV_KEYS = {"num_envs_per_env_runner"}
+MODEL_SECTIONS = ("common", "mlp", "attention", *METHOD_SECTIONS)
+#: The keys every method section sets.
+METHOD_KEYS = {"epsilon", "lr", "rnn_input_dim", "rnn_hidden_dim"}
+#: The reference configs' table: env -> (parallel envs, method -> (eps finish, anneal steps, lr,
+#: rnn_input_dim, rnn_hidden_dim)).
+REFERENCE = {
+    "spread": (
+        8,
+        {
+            "qmix_mlp": (0.05, 500_000, 0.0003, 32, 64),
+            "ff_mlp": (0.05, 500_000, 0.0003, 32, 64),
+            "qmix_attention": (0.05, 500_000, 0.0003, 64, 64),
+            "ff_attention": (0.05, 5_000_000, 0.0003, 64, 64),
+        },
+    ),
+    "tag": (
+        32,
+        {
+            "qmix_mlp": (0.3, 4_000_000, 0.0005, 128, 128),
+            "ff_mlp": (0.3, 4_000_000, 0.0005, 128, 128),
+            "qmix_attention": (0.3, 4_000_000, 0.0005, 128, 128),
+            "ff_attention": (0.3, 4_000_000, 0.0005, 128, 128),
+        },
+    ),
+    "adversary": (
+        8,
+        {
+            "qmix_mlp": (0.05, 1_000_000, 0.0005, 128, 128),
+            "ff_mlp": (0.05, 1_000_000, 0.0005, 128, 128),
+            "qmix_attention": (0.05, 1_000_000, 0.0005, 128, 128),
+            "ff_attention": (0.05, 1_000_000, 0.0005, 128, 128),
+        },
+    ),
+    "guard": (
+        8,
+        {
+            "qmix_mlp": (0.05, 500_000, 0.0003, 64, 256),
+            "ff_mlp": (0.05, 500_000, 0.0003, 64, 256),
+            "qmix_attention": (0.05, 500_000, 0.0003, 32, 64),
+            "ff_attention": (0.05, 5_000_000, 0.0003, 32, 64),
+        },
+    ),
+    "repel": (
+        8,
+        {
+            "qmix_mlp": (0.05, 500_000, 0.0003, 128, 128),
+            "ff_mlp": (0.05, 500_000, 0.0003, 128, 128),
+            "qmix_attention": (0.05, 500_000, 0.0003, 128, 512),
+            "ff_attention": (0.05, 5_000_000, 0.0003, 128, 512),
+        },
+    ),
+    "hunt": (
+        8,
+        {
+            "qmix_mlp": (0.05, 1_000_000, 0.0005, 128, 128),
+            "ff_mlp": (0.05, 500_000, 0.0003, 256, 256),
+            "qmix_attention": (0.05, 1_000_000, 0.0005, 128, 128),
+            "ff_attention": (0.05, 5_000_000, 0.0003, 64, 256),
+        },
+    ),
+}
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -64,9 +134,29 @@ def test_defaults_load_and_use_config_fields(env: str) -> None:
     for section in MODEL_SECTIONS:
         unknown = set(d[section]) - fields
         assert not unknown, f"{env}.yaml {section}: {sorted(unknown)} are not QMIXConfig fields"
-    # Both backbones set the same keys (so switching method never keeps a stale value).
+    # Both backbones set the same keys, every method section the same ones (so switching method
+    # never keeps a stale value); a key is set at one level only.
     assert set(d["mlp"]) == set(d["attention"])
-    assert not set(d["common"]) & set(d["mlp"]), "a key is either common or per backbone"
+    assert all(set(d[m]) == METHOD_KEYS for m in METHOD_SECTIONS), {m: sorted(d[m]) for m in METHOD_SECTIONS}
+    levels = [set(d["common"]), set(d["mlp"]), METHOD_KEYS]
+    assert all(not a & b for i, a in enumerate(levels) for b in levels[i + 1 :]), "a key is set at one level"
+
+
+@pytest.mark.parametrize("env", mpev2.ENVS)
+def test_method_sections_hold_the_reference_table(env: str) -> None:
+    d = load_defaults(env)
+    n_envs, rows = REFERENCE[env]
+    assert d["common"]["num_envs_per_env_runner"] == n_envs
+    assert set(rows) == set(METHOD_SECTIONS)
+    for method, (eps_finish, anneal, lr, rnn_input_dim, rnn_hidden_dim) in rows.items():
+        row = d[method]
+        assert row["epsilon"] == [[0, 1.0], [anneal, eps_finish]], (env, method)
+        assert (row["lr"], row["rnn_input_dim"], row["rnn_hidden_dim"]) == (lr, rnn_input_dim, rnn_hidden_dim)
+    # The *_noda methods use their FlickerFusion method's row.
+    for method in METHODS:
+        cfg = configs.training_overrides(env, method)
+        assert {k: cfg[k] for k in METHOD_KEYS} == d[defaults_section(method)], method
+    assert defaults_section("ff_mlp_noda") == "ff_mlp" and defaults_section("qmix_mlp") == "qmix_mlp"
 
 
 @pytest.mark.parametrize("env", mpev2.ENVS)
@@ -91,7 +181,7 @@ def test_build_config_validates(env: str, method: str) -> None:
     cfg = build_config(env, method)
     cfg.validate()
     d = load_defaults(env)
-    expected = {**d["common"], **d[METHODS[method]["backbone"]], **METHODS[method]}
+    expected = {**d["common"], **d[METHODS[method]["backbone"]], **d[defaults_section(method)], **METHODS[method]}
     ff = expected.pop(FLICKER_FUSION, None)
     for key, value in expected.items():
         assert getattr(cfg, key) == value, key
@@ -143,6 +233,7 @@ def write_defaults(tmp_path: Path, monkeypatch, env: str = "spread", **edits: di
     "edits, field",
     [
         ({"common": {"hiden_dim": 8}}, "common.hiden_dim"),
+        ({"ff_mlp": {"hidden_dim": 8}}, "ff_mlp.hidden_dim"),
         ({"mlp": {"learning_rate": 0.1}}, "mlp.learning_rate"),
         ({"attention": {"n_head": 2}}, "attention.n_head"),
         ({"budget": {"total_steps": 10}}, "total_steps"),
@@ -158,8 +249,9 @@ def test_unknown_key_names_file_and_field(tmp_path: Path, monkeypatch, edits: di
 
 
 def test_patched_defaults_dir_is_used(tmp_path: Path, monkeypatch) -> None:
-    write_defaults(tmp_path, monkeypatch, mlp={"hidden_dim": 24})
-    assert build_config("spread", "qmix_mlp").hidden_dim == 24
+    write_defaults(tmp_path, monkeypatch, qmix_mlp={"rnn_hidden_dim": 24})
+    assert build_config("spread", "qmix_mlp").rnn_hidden_dim == 24
+    assert build_config("spread", "ff_mlp").rnn_hidden_dim == 64
 
 
 @pytest.mark.parametrize("key", ["episodes_per_sample", "validate", "evaluation_duration"])

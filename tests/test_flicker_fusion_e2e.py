@@ -16,7 +16,8 @@ from rllib_ff.experiment import build_config
 from rllib_ff.qmix.episodes import EpisodeCols as C
 
 TINY = {
-    "hidden_dim": 16,
+    "rnn_input_dim": 16,
+    "rnn_hidden_dim": 16,
     "num_envs_per_env_runner": 2,
     "train_batch_size": 2,
     "mixing_embed_dim": 8,
@@ -78,3 +79,37 @@ def test_ff_trains_and_evaluates_everywhere_with_same_parameters(ray_session, tm
         assert all(np.isfinite(r.returns))
     again = rllib_ff.evaluate(path, "spread", "ood1", episodes=2, seed=7)
     assert again.returns == results["ood1"].returns
+
+
+def test_reference_draw_on_a_real_env_runner():
+    """Episodes stored by RLlib's MultiAgentEnvRunner (8 envs, episodes ending and restarting within
+    one sample() call): never a view without targets or other agents, one count per composition
+    shared by the agents, draws made at every episode's reset observation (not all full view), and
+    FlickerFusion's composition weights on the training runner. scripts/ff_dropout_stats.py measures
+    the statistics on many episodes."""
+    from ray.rllib.env.multi_agent_env_runner import MultiAgentEnvRunner
+
+    from rllib_ff.qmix.constants import AGENT_MODULE
+
+    cfg = build_config("spread", "ff_mlp", seed=0, overrides=TINY | {"num_envs_per_env_runner": 8}, num_env_runners=0)
+    cfg.validate()
+    assert cfg.env_config["composition_weights"] == "flicker_fusion"
+    runner = MultiAgentEnvRunner(config=cfg)
+    runner.module[AGENT_MODULE].epsilon = 1.0
+    episodes = [ep for ep in runner.sample(num_episodes=24, explore=True) if ep.is_done]
+    assert len({ep.id_ for ep in episodes}) == len(episodes) >= 24
+    full_view = []
+    for ep in episodes:
+        by_composition: dict[tuple, set] = {}
+        for aid, sa in ep.agent_episodes.items():
+            obs = sa.get_observations(slice(None))
+            present = obs["state_mask"].reshape(-1, 2, 7).sum(-1)
+            visible = obs["entity_mask"].reshape(-1, 2, 7).sum(-1)
+            assert np.all(visible[:, 1] >= 1)
+            assert np.all(visible[present[:, 0] >= 2, 0] >= 2)
+            for p, v in zip(map(tuple, present), map(tuple, present - visible)):
+                by_composition.setdefault(p, set()).add(v)
+            if aid == "agent_0":
+                full_view.append(bool(np.all(present == visible)))
+        assert all(len(v) == 1 for v in by_composition.values()), by_composition
+    assert np.mean(full_view) < 0.5, full_view

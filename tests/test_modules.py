@@ -40,7 +40,15 @@ def env_spaces(env: str = "spread", max_entities: int | None = None) -> tuple[gy
 
 def build_agent(backbone: str = "mlp", env: str = "spread", max_entities: int | None = None, **overrides: Any):
     obs_space, act_space, caps, n_train = env_spaces(env, max_entities)
-    cfg = {"backbone": backbone, "hidden_dim": HIDDEN, "type_caps": caps, "n_train": n_train, "n_heads": 2}
+    cfg = {
+        "backbone": backbone,
+        "rnn_input_dim": HIDDEN,
+        "rnn_hidden_dim": HIDDEN,
+        "attn_embed_dim": HIDDEN,
+        "type_caps": caps,
+        "n_train": n_train,
+        "n_heads": 2,
+    }
     cfg.update(overrides)
     return RLModuleSpec(
         module_class=QMIXAgentModule, observation_space=obs_space, action_space=act_space, model_config=cfg
@@ -150,7 +158,7 @@ def test_state_features_masks_and_flattens() -> None:
 def test_mixer_module_builds_learner_only_and_targets() -> None:
     obs_space, act_space, _, _ = env_spaces()
     e, f = obs_space[Keys.STATE].shape
-    agent_cfg = {"backbone": "mlp", "hidden_dim": HIDDEN, "type_caps": [7, 7], "n_train": [4, 4]}
+    agent_cfg = {"backbone": "mlp", "rnn_hidden_dim": HIDDEN, "type_caps": [7, 7], "n_train": [4, 4]}
     spec = MultiRLModuleSpec(
         rl_module_specs={
             "agent": RLModuleSpec(
@@ -304,8 +312,8 @@ def test_attention_params_independent_of_entities_and_mask() -> None:
 
 
 def test_mlp_reads_only_first_n_train_rows() -> None:
-    module = build_agent("mlp")  # caps [7, 7], n_train [4, 4]
-    assert module.n_train == [4, 4]
+    module = build_agent("mlp")  # caps [7, 7], n_train [4, 4], no mlp_rows: n_train rows
+    assert module.mlp_rows == [4, 4]
     obs = random_obs(module, 2, 3, seed=7)
     obs[Keys.ENTITY_MASK][:] = 1
     ref = q_values(module, obs)
@@ -370,8 +378,15 @@ def test_target_networks(backbone: str) -> None:
     ("overrides", "key"),
     [
         ({"backbone": "transformer"}, "backbone"),
-        ({"hidden_dim": 0}, "hidden_dim"),
-        ({"hidden_dim": "64"}, "hidden_dim"),
+        ({"rnn_input_dim": 0}, "rnn_input_dim"),
+        ({"rnn_input_dim": "64"}, "rnn_input_dim"),
+        ({"rnn_hidden_dim": 0}, "rnn_hidden_dim"),
+        ({"rnn_hidden_dim": 2.5}, "rnn_hidden_dim"),
+        ({"backbone": "attention", "attn_embed_dim": 0}, "attn_embed_dim"),
+        ({"backbone": "attention", "attn_embed_dim": 10, "n_heads": 4}, "attn_embed_dim"),
+        ({"mlp_rows": [8, 4]}, "mlp_rows"),
+        ({"mlp_rows": [0, 4]}, "mlp_rows"),
+        ({"mlp_rows": [7]}, "mlp_rows"),
         ({"type_caps": None}, "type_caps"),
         ({"type_caps": [7, 6]}, "type_caps"),
         ({"n_train": None}, "n_train"),
@@ -387,12 +402,61 @@ def test_agent_bad_config(overrides: dict, key: str) -> None:
         build_agent(**overrides)
 
 
+@pytest.mark.parametrize("backbone", ["mlp", "attention"])
+def test_separate_widths(backbone: str) -> None:
+    """fc (rnn_input_dim) -> GRU (rnn_hidden_dim) -> head; attention tokens at attn_embed_dim."""
+    module = build_agent(backbone, rnn_input_dim=12, rnn_hidden_dim=20, attn_embed_dim=8)
+    gru = module.nets["gru"]
+    assert (gru.input_size, gru.hidden_size) == (12, 20)
+    assert module.nets["head"].in_features == 20 and module.nets["encoder"].fc.out_features == 12
+    assert module.get_initial_state()[HIDDEN_STATE].shape == (20,)
+    if backbone == "attention":
+        assert module.nets["encoder"].attn.embed_dim == 8
+        assert module.nets["encoder"].fc.in_features == 2 * 8 + N_ACTIONS
+    out = module.compute_q_values({Columns.OBS: random_obs(module, 2, 3)})
+    assert out[QF_PREDS].shape == (2, 3, N_ACTIONS)
+
+
+def test_legacy_hidden_dim_sets_every_width() -> None:
+    """Checkpoints made before the widths were separate carry only ``hidden_dim``."""
+    obs_space, act_space, caps, n_train = env_spaces()
+    for backbone in ("mlp", "attention"):
+        cfg = {"backbone": backbone, "hidden_dim": 16, "type_caps": caps, "n_train": n_train, "n_heads": 2}
+        module = RLModuleSpec(
+            module_class=QMIXAgentModule, observation_space=obs_space, action_space=act_space, model_config=cfg
+        ).build()
+        assert (module.rnn_input_dim, module.hidden_dim) == (16, 16)
+
+
+def test_plain_mlp_reads_every_capacity_slot() -> None:
+    """mlp_rows = type_caps (plain QMIX-MLP): every slot of every type is an input, in row order;
+    absent rows are zero inputs; FlickerFusion's n_train rows give a smaller first layer."""
+    plain = build_agent("mlp", mlp_rows=[7, 7])
+    ff = build_agent("mlp", mlp_rows=[4, 4])
+    n_features = plain.observation_space[Keys.ENTITIES].shape[1]
+    assert plain.nets["encoder"].fc.in_features == 14 * n_features + N_ACTIONS
+    assert ff.nets["encoder"].fc.in_features == 8 * n_features + N_ACTIONS
+    assert plain.nets["encoder"].rows.tolist() == list(range(14))
+    obs = random_obs(plain, 2, 3, seed=7)
+    obs[Keys.ENTITY_MASK][:] = 1
+    ref = q_values(plain, obs)
+    for row in (4, 6, 7 + 4, 13):  # beyond n_train: plain QMIX-MLP reads them
+        changed = {k: v.clone() for k, v in obs.items()}
+        changed[Keys.ENTITIES][..., row, :] += 5.0
+        assert not torch.allclose(q_values(plain, changed), ref, atol=1e-5), row
+        # ... unless the row is absent (zero input whatever it holds).
+        changed[Keys.ENTITY_MASK][..., row] = 0
+        obs_absent = {k: v.clone() for k, v in obs.items()}
+        obs_absent[Keys.ENTITY_MASK][..., row] = 0
+        assert torch.equal(q_values(plain, changed), q_values(plain, obs_absent)), row
+
+
 def test_own_query_attention_equals_multihead_attention():
     """The folded single-query attention gives nn.MultiheadAttention's result with its parameters."""
     from rllib_ff.modules.agent import _AttentionEncoder
 
     torch.manual_seed(0)
-    enc = _AttentionEncoder(6, 5, 32, 4)
+    enc = _AttentionEncoder(6, 5, 32, 32, 4)
     tokens = torch.randn(10, 14, 32)
     ignore = torch.rand(10, 14) > 0.5
     ignore[:, 0] = False
@@ -405,7 +469,7 @@ def test_attention_relative_features_feed_rows_relative_to_self() -> None:
     from rllib_ff.modules.agent import _AttentionEncoder
 
     torch.manual_seed(0)
-    enc = _AttentionEncoder(6, 5, 16, 4, relative=4)
+    enc = _AttentionEncoder(6, 5, 16, 16, 4, relative=4)
     seen = {}
     enc.token.register_forward_pre_hook(lambda mod, args: seen.setdefault("x", args[0]))
     ent = torch.randn(3, 14, 6)

@@ -21,10 +21,11 @@ import ray
 from mpev2 import Keys, register_rllib_envs
 from mpev2.spaces import entity_observation_space
 from ray.rllib.env.multi_agent_env import MultiAgentEnv
+from ray.rllib.utils.metrics import ALL_MODULES, LEARNER_RESULTS
 from ray.tune.registry import ENV_CREATOR, _global_registry
 
 import rllib_ff  # noqa: F401 - registers the mpev2/<env> ids
-from rllib_ff.qmix.constants import AGENT_MODULE, MIXER_MODULE, NUM_TARGET_UPDATES
+from rllib_ff.qmix.constants import AGENT_MODULE, MIXER_MODULE, NUM_TARGET_UPDATES, NUM_UPDATES
 from rllib_ff.qmix.qmix import QMIXConfig
 
 ENV = "mpev2/spread"
@@ -39,7 +40,11 @@ def _env_ids_registered() -> None:
 
 
 def base() -> QMIXConfig:
-    return QMIXConfig().environment(ENV).training(hidden_dim=8, mixing_embed_dim=4, hypernet_embed_dim=8)
+    return (
+        QMIXConfig()
+        .environment(ENV)
+        .training(rnn_input_dim=8, rnn_hidden_dim=8, attn_embed_dim=8, mixing_embed_dim=4, hypernet_embed_dim=8)
+    )
 
 
 def check_raises(cfg: QMIXConfig, *words: str) -> str:
@@ -72,7 +77,16 @@ def test_unknown_choice_names_field_and_allowed(field: str, allowed: list[str]) 
 # ---------------------------------------------------------------------------- positive ints
 @pytest.mark.parametrize(
     "field",
-    ["hidden_dim", "mixing_embed_dim", "hypernet_embed_dim", "train_batch_size", "target_network_update_freq"],
+    [
+        "rnn_input_dim",
+        "rnn_hidden_dim",
+        "attn_embed_dim",
+        "mixing_embed_dim",
+        "hypernet_embed_dim",
+        "train_batch_size",
+        "target_network_update_freq",
+        "num_updates_per_iteration",
+    ],
 )
 @pytest.mark.parametrize("value", [0, -3, 2.5, True])
 def test_non_positive_int_names_field(field: str, value: Any) -> None:
@@ -119,11 +133,86 @@ def test_good_epsilon_schedule_validates() -> None:
 
 
 # ---------------------------------------------------------------------------- attention heads
-def test_attention_hidden_dim_divisible_by_heads() -> None:
-    check_raises(base().training(backbone="attention", hidden_dim=10, n_heads=4), "hidden_dim=10", "n_heads=4")
-    base().training(backbone="attention", hidden_dim=8, n_heads=4).validate()
+def test_attention_embed_dim_divisible_by_heads() -> None:
+    cfg = base().training(backbone="attention", attn_embed_dim=10, n_heads=4)
+    check_raises(cfg, "attn_embed_dim=10", "n_heads=4")
+    base().training(backbone="attention", attn_embed_dim=8, n_heads=4, rnn_input_dim=10).validate()
     # The MLP backbone has no heads: no constraint.
-    base().training(backbone="mlp", hidden_dim=10, n_heads=4).validate()
+    base().training(backbone="mlp", attn_embed_dim=10, n_heads=4).validate()
+
+
+def test_reference_defaults() -> None:
+    cfg = QMIXConfig()
+    assert (cfg.num_updates_per_iteration, cfg.reward_standardization) == (8, True)
+    assert (cfg.rnn_input_dim, cfg.rnn_hidden_dim, cfg.attn_embed_dim, cfg.n_heads) == (64, 64, 128, 4)
+    assert cfg.flicker_fusion_config == {
+        "enabled": False,
+        "mode": "domain_aware",
+        "train_draw": "episode",
+        "n_train": None,
+    }
+    assert not hasattr(cfg, "hidden_dim")
+
+
+def test_widths_reach_the_agent_module() -> None:
+    mc = base().training(rnn_input_dim=12, rnn_hidden_dim=20, attn_embed_dim=16).agent_model_config()
+    assert (mc["rnn_input_dim"], mc["rnn_hidden_dim"], mc["attn_embed_dim"]) == (12, 20, 16)
+    # Plain QMIX-MLP reads every capacity slot; FlickerFusion's MLP n_train packed rows per type.
+    assert mc["mlp_rows"] == [7, 7] and mc["n_train"] == [4, 4]
+    assert base().flicker_fusion(enabled=True).agent_model_config()["mlp_rows"] == [4, 4]
+
+
+def test_plain_and_ff_mlp_parameter_counts() -> None:
+    """One module per method for every domain: plain QMIX-MLP's first layer reads 14 rows, FF's 8."""
+    from rllib_ff.evaluation import count_parameters
+
+    def n_params(cfg: QMIXConfig) -> int:
+        return count_parameters(cfg.get_multi_rl_module_spec(inference_only=True).build()[AGENT_MODULE])
+
+    plain, ff = n_params(base()), n_params(base().flicker_fusion(enabled=True))
+    info = base().env_info()
+    assert plain - ff == (14 - 8) * info.n_features * 8  # rnn_input_dim = 8
+
+
+@pytest.mark.parametrize("value", [None, 1, "yes"])
+def test_bad_reward_standardization(value: Any) -> None:
+    check_raises(base().training(reward_standardization=value), "reward_standardization", repr(value), "True")
+
+
+@pytest.mark.parametrize("value", ["per_episode", None, 1])
+def test_bad_train_draw(value: Any) -> None:
+    cfg = base().flicker_fusion(enabled=True, train_draw=value)
+    check_raises(cfg, "train_draw", repr(value), "'episode'", "'step'")
+
+
+def test_flicker_fusion_turns_on_composition_weights_for_training_only() -> None:
+    ff = base().flicker_fusion(enabled=True)
+    ff.validate()
+    assert ff.env_config["composition_weights"] == "flicker_fusion"
+    assert ff.get_evaluation_config_object().env_config["composition_weights"] == "uniform"
+    plain = base()
+    plain.validate()
+    assert "composition_weights" not in plain.env_config
+    assert "composition_weights" not in (plain.get_evaluation_config_object().env_config or {})
+    # An explicit value is kept for training.
+    own = base().environment(ENV, env_config={"composition_weights": "uniform"}).flicker_fusion(enabled=True)
+    own.validate()
+    assert own.env_config["composition_weights"] == "uniform"
+
+
+def test_bad_composition_weights_names_option_and_allowed() -> None:
+    cfg = base().environment(ENV, env_config={"composition_weights": "ff"})
+    check_raises(cfg, "composition_weights='ff'", "'uniform'", "'flicker_fusion'")
+
+
+def test_ff_dropout_kwargs_follow_env_and_domain() -> None:
+    cfg = base().flicker_fusion(enabled=True, mode="uniform", train_draw="step")
+    kw = cfg.ff_dropout_kwargs()
+    assert (kw["type_caps"], kw["n_train"], kw["mode"], kw["train_draw"]) == ((7, 7), (4, 4), "uniform", "step")
+    assert kw["intra_max"] == [1, 1] and kw["count_caps"][0] == {1: (0, 0), 2: (0, 1), 3: (1, 1)}
+    assert cfg.ff_dropout_kwargs(domain="ood1")["intra_max"] == [2, 0]
+    assert cfg.ff_dropout_kwargs(domain="ood2")["intra_max"] == [0, 2]
+    assert base().ff_dropout_kwargs() is None
 
 
 # ---------------------------------------------------------------------------- env
@@ -224,7 +313,8 @@ def test_target_network_updates_only_at_interval(ray_session) -> None:
             num_episodes_per_sample=1,
             train_batch_size=1,
             target_network_update_freq=freq,
-            hidden_dim=8,
+            rnn_input_dim=8,
+            rnn_hidden_dim=8,
             mixing_embed_dim=4,
             hypernet_embed_dim=8,
         )
@@ -258,6 +348,8 @@ def test_target_network_updates_only_at_interval(ray_session) -> None:
             if expect_copy:
                 last_copy, copies = episodes, copies + 1
             assert result[NUM_TARGET_UPDATES] == copies
+            # The learner counts its gradient updates: 8 (the default) per sampled batch.
+            assert result[LEARNER_RESULTS][ALL_MODULES][NUM_UPDATES] == 8, it
             prev = now
         assert copies == iterations // freq
     finally:

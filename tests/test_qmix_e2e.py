@@ -57,7 +57,8 @@ TWO_STEP_TRAINING = {
     "num_updates_per_iteration": 1,
     "target_network_update_freq": 40,  # episodes (5 iterations)
     "replay_buffer_config": {"capacity": 500},
-    "hidden_dim": 32,
+    "rnn_input_dim": 32,
+    "rnn_hidden_dim": 32,
     "mixing_embed_dim": 8,
     "hypernet_embed_dim": 32,
 }
@@ -68,7 +69,8 @@ ITERATIONS = 2
 EVAL_SEED = 123
 EVAL_EPISODES = 3
 SPREAD_OVERRIDES = {
-    "hidden_dim": 16,
+    "rnn_input_dim": 16,
+    "rnn_hidden_dim": 16,
     "mixing_embed_dim": 8,
     "hypernet_embed_dim": 16,
     "num_envs_per_env_runner": 2,

@@ -29,6 +29,7 @@ from rllib_ff.qmix.constants import AGENT_MODULE, GRAD_NORM, MIXER_MODULE, TARGE
 from rllib_ff.qmix.episodes import EpisodeCols as C
 from rllib_ff.qmix.qmix import QMIXConfig
 from rllib_ff.qmix.replay import stack_episodes
+from rllib_ff.qmix.torch.qmix_torch_learner import standardize_rewards
 
 ENV = "mpev2/spread"
 GAMMA = 0.9
@@ -46,7 +47,16 @@ def _env_ids_registered() -> None:
 # ---------------------------------------------------------------------------- fixtures / helpers
 def make_config(**training: Any) -> QMIXConfig:
     kwargs: dict[str, Any] = dict(
-        train_batch_size=2, hidden_dim=8, mixing_embed_dim=4, hypernet_embed_dim=8, n_heads=2, gamma=GAMMA
+        train_batch_size=2,
+        rnn_input_dim=8,
+        rnn_hidden_dim=8,
+        attn_embed_dim=8,
+        mixing_embed_dim=4,
+        hypernet_embed_dim=8,
+        n_heads=2,
+        gamma=GAMMA,
+        # The hand-computed TD targets below use raw rewards; standardization has its own test.
+        reward_standardization=False,
     )
     kwargs.update(training)
     cfg = QMIXConfig().environment(ENV).training(**kwargs)
@@ -243,6 +253,42 @@ def test_td_target_matches_hand_computed(dims, monkeypatch, double_q: bool) -> N
         out = loss_only(learner, single)
         np.testing.assert_allclose(out[TARGET_MEAN], y[i, t], rtol=1e-5, atol=1e-6, err_msg=f"y[{i}, {t}]")
         np.testing.assert_allclose(out[TD_LOSS], (q_tot[i, t] - y[i, t]) ** 2, rtol=1e-5, atol=1e-6)
+
+
+def test_standardize_rewards_by_hand() -> None:
+    reward = torch.tensor([[1.0, 2.0, 3.0], [4.0, 7.0, -9.0]])
+    filled = torch.tensor([[True, True, True], [True, False, False]])
+    # Filled rewards 1, 2, 3, 4: mean 2.5, std (Bessel) sqrt(5/3) = 1.2909944.
+    std = (5.0 / 3.0) ** 0.5
+    expected = [[(r - 2.5) / (std + 1e-5) for r in (1.0, 2.0, 3.0)], [(4.0 - 2.5) / (std + 1e-5), 0.0, 0.0]]
+    got = standardize_rewards(reward, filled)
+    np.testing.assert_allclose(got.numpy(), np.array(expected), rtol=1e-6)
+    np.testing.assert_allclose(got.numpy()[0, 0], -1.1618950, rtol=1e-5)
+    assert torch.equal(standardize_rewards(reward, torch.zeros_like(filled)), torch.zeros_like(reward))
+
+
+def test_reward_standardization_in_td_target(dims, monkeypatch) -> None:
+    """On a batch with padding: the learner's targets use (r - mean) / (std + 1e-5) over the filled
+    steps of the whole batch (numpy's ddof=1 std), and the default config standardizes."""
+    assert QMIXConfig().reward_standardization is True
+    learner = make_learner(mixer="vdn", reward_standardization=True)
+    long = make_episode(dims, presence(dims, T, SPANS), seed=1)
+    short = make_episode(dims, presence(dims, 3, {0: (0, 3), 1: (1, 3)}), seed=2)
+    batch = stack_episodes([long, short])
+    batch[C.REWARD][:] = np.array([[0.5, -1.0, 2.0, 3.5], [1.0, 0.0, -2.5, 99.0]], dtype=batch[C.REWARD].dtype)
+    assert not batch[C.FILLED][1, 3]  # the 99 is padding: outside mean and std
+    q_live, q_target = fake_q(dims, batch, seed=7)
+    patch_agent_q(monkeypatch, learner, q_live, q_target)
+    r = batch[C.REWARD][batch[C.FILLED]].astype(np.float64)
+    hand = copy_batch(batch)
+    hand[C.REWARD] = np.where(batch[C.FILLED], (batch[C.REWARD] - r.mean()) / (r.std(ddof=1) + 1e-5), 0.0)
+    y, q_tot = hand_targets(hand, q_live, q_target, double_q=True)
+    mask = loss_mask(batch)
+    out = loss_only(learner, batch)
+    np.testing.assert_allclose(out[TARGET_MEAN], y[mask].mean(), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(out[TD_LOSS], ((q_tot - y)[mask] ** 2).mean(), rtol=1e-5, atol=1e-6)
+    raw = loss_only(make_learner(mixer="vdn"), batch)  # make_config's default here: off
+    assert raw[TARGET_MEAN] != pytest.approx(out[TARGET_MEAN], abs=1e-3)
 
 
 def test_terminated_kills_bootstrap(dims, monkeypatch) -> None:

@@ -116,6 +116,19 @@ def test_methods_of_an_env_get_the_same_tuning(env: str) -> None:
     assert all(s == reference for s in shapes.values()), shapes
 
 
+@pytest.mark.parametrize("pair", PAIRS, ids=pair_id)
+def test_grid_lies_around_the_method_defaults(pair: tuple[str, str]) -> None:
+    """The paper's lr x width search: both learning rates, and the method's own default GRU width
+    among the searched ones (its defaults-file value is one grid point)."""
+    env, method = pair
+    cfg = load(env, method)
+    assert set(cfg.search_space) == {"lr", "rnn_hidden_dim"}
+    assert cfg.search_space["lr"] == {"grid": [0.0003, 0.0005]}
+    defaults = configs.training_overrides(env, method)
+    assert defaults["lr"] in cfg.search_space["lr"]["grid"]
+    assert defaults["rnn_hidden_dim"] in cfg.search_space["rnn_hidden_dim"]["grid"], defaults["rnn_hidden_dim"]
+
+
 # ---------------------------------------------------------------------------- param_space / trial config
 @pytest.mark.parametrize("pair", PAIRS, ids=pair_id)
 def test_param_space_builds_a_valid_config(pair: tuple[str, str]) -> None:
@@ -150,7 +163,7 @@ def test_param_space_samplers() -> None:
     space = {
         "lr": {"loguniform": [1.0e-4, 1.0e-3]},
         "gamma": {"uniform": [0.9, 0.99]},
-        "hidden_dim": {"choice": [32, 64]},
+        "rnn_hidden_dim": {"choice": [32, 64]},
         "target_network_update_freq": {"randint": [100, 300]},
         "train_batch_size": {"grid": [16, 32]},
     }
@@ -158,7 +171,7 @@ def test_param_space_samplers() -> None:
     assert type(ps["lr"]) is type(tune.loguniform(1e-4, 1e-3))
     assert (ps["lr"].lower, ps["lr"].upper) == (1e-4, 1e-3)
     assert type(ps["gamma"]) is type(tune.uniform(0, 1)) and ps["gamma"].upper == 0.99
-    assert ps["hidden_dim"].categories == [32, 64]
+    assert ps["rnn_hidden_dim"].categories == [32, 64]
     assert type(ps["target_network_update_freq"]) is type(tune.randint(0, 1))
     assert ps["train_batch_size"] == {"grid_search": [16, 32]}
     assert {name for spec in space.values() for name in spec} == set(SAMPLERS)
@@ -180,7 +193,7 @@ def test_trial_overrides_need_exactly_the_search_keys() -> None:
     with pytest.raises(ValueError, match=r"spread/qmix_mlp\.yaml.*search_space keys"):
         sweep_trial_overrides(cfg, {"lr": 3e-4})
     with pytest.raises(ValueError, match="search_space keys"):
-        sweep_trial_overrides(cfg, {"lr": 3e-4, "hidden_dim": 64, "hiden_dim": 8})
+        sweep_trial_overrides(cfg, {"lr": 3e-4, "rnn_hidden_dim": 64, "hiden_dim": 8})
 
 
 # ---------------------------------------------------------------------------- edited copies
@@ -201,9 +214,11 @@ def test_fixed_values_reach_the_trial(tmp_path: Path) -> None:
     cfg = load_sweep_config(write_sweep(tmp_path, edit))
     # The method's own flicker_fusion values are kept (build_config replaces the whole mapping).
     assert cfg.fixed[FLICKER_FUSION] == {**METHODS["ff_mlp"][FLICKER_FUSION], "n_train": None}
-    config = build_config("spread", "ff_mlp", overrides=sweep_trial_overrides(cfg, {"lr": 5e-4, "hidden_dim": 128}))
+    sampled = {"lr": 5e-4, "rnn_hidden_dim": 128}
+    config = build_config("spread", "ff_mlp", overrides=sweep_trial_overrides(cfg, sampled))
     config.validate()
-    assert (config.gamma, config.num_envs_per_env_runner, config.lr, config.hidden_dim) == (0.95, 4, 5e-4, 128)
+    assert (config.gamma, config.num_envs_per_env_runner, config.lr, config.rnn_hidden_dim) == (0.95, 4, 5e-4, 128)
+    assert config.rnn_input_dim == 32  # not searched: the method's default
     assert config.flicker_fusion_config["enabled"] is True
     assert config.flicker_fusion_config["mode"] == "domain_aware"
 
@@ -260,7 +275,10 @@ BAD = {
     "loguniform lo <= 0": (_set("search_space", "lr", value={"loguniform": [0.0, 1e-3]}), "search_space.lr"),
     "uniform lo >= hi": (_set("search_space", "lr", value={"uniform": [1e-3, 1e-4]}), "search_space.lr"),
     "uniform string bound": (_set("search_space", "lr", value={"uniform": ["1e-4", 1e-3]}), "search_space.lr"),
-    "randint float": (_set("search_space", "hidden_dim", value={"randint": [32, 64.5]}), "search_space.hidden_dim"),
+    "randint float": (
+        _set("search_space", "rnn_hidden_dim", value={"randint": [32, 64.5]}),
+        "search_space.rnn_hidden_dim",
+    ),
     "search key not a field": (_set("search_space", "hiden_dim", value={"choice": [64]}), "search_space.hiden_dim"),
     "search key set by the method": (_set("search_space", "backbone", value={"choice": ["mlp"]}), "backbone"),
     "search key also fixed": (_set("fixed", "lr", value=1e-4), "lr"),

@@ -12,7 +12,8 @@ of ``tests/test_qmix_e2e.py``, about 5 s on one CPU)::
         .environment(TwoStepGame)  # the class: called with the env_config, like any RLlib env
         .env_runners(num_env_runners=0, num_envs_per_env_runner=8)
         .training(epsilon=[[0, 1.0]], lr=5e-3, train_batch_size=32, target_network_update_freq=40,
-                  replay_buffer_config={"capacity": 500}, hidden_dim=32, mixing_embed_dim=8,
+                  replay_buffer_config={"capacity": 500}, rnn_input_dim=32, rnn_hidden_dim=32,
+                  mixing_embed_dim=8,
                   hypernet_embed_dim=32)
         .debugging(seed=0)
     )

@@ -1,19 +1,28 @@
 """The shared QMIX agent network as an RLlib (new API stack) ``TorchRLModule``.
 
 One :class:`QMIXAgentModule` is shared by all agents (parameter sharing). It reads the
-entity-observation dict of the env <-> algorithm contract (``mpev2.core``, DESIGN.md) and
-outputs one Q-value per discrete action, through a GRU cell that carries the agent's memory.
+entity-observation dict of the env <-> algorithm contract (``mpev2.core``: ``entities`` ``(E, F)``
+rows grouped in fixed blocks of ``type_caps[l]`` rows per entity type, present entities first,
+the agent's own row first, zero padding rows; ``entity_mask``; ``last_action``) and outputs one
+Q-value per discrete action, through a GRU cell that carries the agent's memory.
 
 ``model_config`` keys
 ---------------------
 - ``backbone``: ``"mlp"`` (default) or ``"attention"``.
-- ``hidden_dim``: int > 0, width of every hidden layer and of the GRU state (default 64).
+- ``rnn_input_dim``: int > 0, width of the fc layer in front of the GRU (default 64).
+- ``rnn_hidden_dim``: int > 0, width of the GRU state (default 64).
+- ``attn_embed_dim``: int > 0, token and attention width (``"attention"`` only, default 128).
+- ``hidden_dim``: legacy (checkpoints made before the widths were separate): when none of the
+  three widths above is given, all three take this value.
 - ``type_caps``: list[int], required: the number of rows of every entity-type block of
   ``entities`` (in type order); must sum to ``E``.
-- ``n_train``: list[int], one per type, required for ``"mlp"``: the MLP reads only the first
-  ``n_train[l]`` rows of block ``l`` (``0 <= n_train[l] <= type_caps[l]``, ``n_train[0] >= 1``
-  since the agent's own row is row 0). Ignored by ``"attention"``.
-- ``n_heads``: int > 0, attention heads (``"attention"`` only, default 4); ``hidden_dim`` must
+- ``mlp_rows``: list[int], one per type (``"mlp"``): the MLP reads the first ``mlp_rows[l]`` rows
+  of block ``l`` (``0 <= mlp_rows[l] <= type_caps[l]``, ``mlp_rows[0] >= 1`` since the agent's own
+  row is row 0). FlickerFusion gives ``n_train`` (its packed kept rows, the in-domain size); plain
+  QMIX gives ``type_caps`` (every capacity slot, zero rows where absent). Default: ``n_train``.
+- ``n_train``: list[int], one per type: the in-domain maximum per type (required for ``"mlp"``
+  when ``mlp_rows`` is not given). Ignored by ``"attention"``.
+- ``n_heads``: int > 0, attention heads (``"attention"`` only, default 4); ``attn_embed_dim`` must
   be divisible by it.
 - ``relative_features``: int >= 0 (``"attention"`` only, default 0): the last ``k`` feature
   columns of every row are also given relative to the agent's own row (MPEv2: 4, position and
@@ -24,20 +33,22 @@ are ignored.
 
 Networks
 --------
-- ``mlp``: ``x = concat(first n_train[l] rows of every block l (rows with entity_mask == 0
-  zeroed), flattened, last_action) -> Linear(hidden) -> ReLU -> GRUCell(hidden) -> Linear(A)``.
-- ``attention``: ``token = Linear(F + k, hidden) -> ReLU -> Linear(hidden, hidden)`` per entity
-  row (the row, plus its last ``k = relative_features`` columns minus the own row's); one
-  multi-head attention layer in which the agent's own token (row 0) queries all rows
-  (rows with ``entity_mask == 0`` get no weight; row 0 always counts as present); then
-  ``concat(attention output, own token, last_action) -> Linear(hidden) -> ReLU -> GRUCell ->
-  Linear(A)``. No parameter depends on ``E``, so one module runs with any number of entities.
+- ``mlp``: ``x = concat(first mlp_rows[l] rows of every block l (rows with entity_mask == 0
+  zeroed), flattened, last_action) -> Linear(rnn_input_dim) -> ReLU -> GRUCell(rnn_hidden_dim) ->
+  Linear(A)``.
+- ``attention``: ``token = Linear(F + k, attn_embed_dim) -> ReLU -> Linear(attn_embed_dim,
+  attn_embed_dim)`` per entity row (the row, plus its last ``k = relative_features`` columns minus
+  the own row's); one multi-head attention layer in which the agent's own token (row 0) queries
+  all rows (rows with ``entity_mask == 0`` get no weight; row 0 always counts as present); then
+  ``concat(attention output, own token, last_action) -> Linear(rnn_input_dim) -> ReLU -> GRUCell(
+  rnn_hidden_dim) -> Linear(A)``. No parameter depends on ``E``, so one module runs with any
+  number of entities.
 
 Batches
 -------
 - ``compute_q_values(batch)`` / ``forward_train`` / ``forward_target``: ``batch[Columns.OBS]``
   is a dict of tensors ``[B, T, ...]``; ``batch[Columns.STATE_IN] = {HIDDEN_STATE: [B, H]}``
-  (optional: missing means the initial state); optional ``batch[RESETS]`` ``[B, T]`` bool:
+  (``H = rnn_hidden_dim``; optional: missing means the initial state); optional ``batch[RESETS]`` ``[B, T]`` bool:
   where True the hidden state is re-initialised to the initial state *before* step ``t``
   (a newly appearing agent starts fresh). Returns ``{QF_PREDS: [B, T, A],
   Columns.STATE_OUT: {HIDDEN_STATE: [B, H]}}``. The per-row encoding runs batched over all
@@ -84,7 +95,8 @@ RESETS = "resets"
 #: Allowed ``model_config["backbone"]`` values.
 BACKBONES = ("mlp", "attention")
 
-_DEFAULT_HIDDEN_DIM = 64
+_DEFAULT_RNN_DIM = 64
+_DEFAULT_ATTN_EMBED_DIM = 128
 _DEFAULT_N_HEADS = 4
 
 
@@ -115,11 +127,11 @@ def _positive_int(cfg: Mapping[str, Any], key: str, default: int) -> int:
 class _MLPEncoder(nn.Module):
     """Flattened first-``n_train`` rows per block ++ last action -> Linear -> ReLU."""
 
-    def __init__(self, rows: Sequence[int], n_features: int, n_actions: int, hidden_dim: int) -> None:
+    def __init__(self, rows: Sequence[int], n_features: int, n_actions: int, out_dim: int) -> None:
         super().__init__()
         # Non-persistent: an index, not a weight (never synced, never checkpointed).
         self.register_buffer("rows", torch.as_tensor(list(rows), dtype=torch.long), persistent=False)
-        self.fc = nn.Linear(len(rows) * n_features + n_actions, hidden_dim)
+        self.fc = nn.Linear(len(rows) * n_features + n_actions, out_dim)
 
     def forward(self, entities: torch.Tensor, mask: torch.Tensor, last_action: torch.Tensor) -> torch.Tensor:
         rows = entities.index_select(-2, self.rows) * mask.index_select(-1, self.rows).unsqueeze(-1)
@@ -130,14 +142,16 @@ class _MLPEncoder(nn.Module):
 class _AttentionEncoder(nn.Module):
     """Per-row token MLP, own token (row 0) attends over present rows, then Linear -> ReLU."""
 
-    def __init__(self, n_features: int, n_actions: int, hidden_dim: int, n_heads: int, relative: int = 0) -> None:
+    def __init__(
+        self, n_features: int, n_actions: int, embed_dim: int, out_dim: int, n_heads: int, relative: int = 0
+    ) -> None:
         super().__init__()
         self.relative = relative
         self.token = nn.Sequential(
-            nn.Linear(n_features + relative, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim)
+            nn.Linear(n_features + relative, embed_dim), nn.ReLU(), nn.Linear(embed_dim, embed_dim)
         )
-        self.attn = nn.MultiheadAttention(hidden_dim, n_heads, batch_first=True)
-        self.fc = nn.Linear(2 * hidden_dim + n_actions, hidden_dim)
+        self.attn = nn.MultiheadAttention(embed_dim, n_heads, batch_first=True)
+        self.fc = nn.Linear(2 * embed_dim + n_actions, out_dim)
 
     def forward(self, entities: torch.Tensor, mask: torch.Tensor, last_action: torch.Tensor) -> torch.Tensor:
         lead = entities.shape[:-2]
@@ -206,7 +220,12 @@ class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI
         backbone = cfg.get("backbone", "mlp")
         if backbone not in BACKBONES:
             raise ValueError(f"model_config['backbone'] must be one of {BACKBONES}, got {backbone!r}")
-        hidden_dim = _positive_int(cfg, "hidden_dim", _DEFAULT_HIDDEN_DIM)
+        widths = ("rnn_input_dim", "rnn_hidden_dim", "attn_embed_dim")
+        if "hidden_dim" in cfg and not any(k in cfg for k in widths):
+            legacy = _positive_int(cfg, "hidden_dim", _DEFAULT_RNN_DIM)
+            cfg = {**cfg, **dict.fromkeys(widths, legacy)}
+        rnn_input_dim = _positive_int(cfg, "rnn_input_dim", _DEFAULT_RNN_DIM)
+        rnn_hidden_dim = _positive_int(cfg, "rnn_hidden_dim", _DEFAULT_RNN_DIM)
         type_caps = _int_list(cfg, "type_caps")
         if any(c < 1 for c in type_caps) or sum(type_caps) != n_rows:
             raise ValueError(
@@ -215,27 +234,32 @@ class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI
             )
 
         self.backbone: str = backbone
-        self.hidden_dim: int = hidden_dim
+        self.rnn_input_dim: int = rnn_input_dim
+        #: Width of the GRU state (``rnn_hidden_dim``).
+        self.hidden_dim: int = rnn_hidden_dim
         self.n_actions: int = n_actions
         self.type_caps: list[int] = type_caps
         self.epsilon = 0.0
 
         if backbone == "mlp":
-            n_train = _int_list(cfg, "n_train", length=len(type_caps))
-            if any(not 0 <= n <= c for n, c in zip(n_train, type_caps, strict=True)) or n_train[0] < 1:
+            key = "mlp_rows" if cfg.get("mlp_rows") is not None else "n_train"
+            mlp_rows = _int_list(cfg, key, length=len(type_caps))
+            if any(not 0 <= n <= c for n, c in zip(mlp_rows, type_caps, strict=True)) or mlp_rows[0] < 1:
                 raise ValueError(
-                    f"model_config['n_train'] must satisfy 0 <= n_train[l] <= type_caps[l] = {type_caps} and "
-                    f"n_train[0] >= 1 (the own row), got {n_train}"
+                    f"model_config[{key!r}] must satisfy 0 <= {key}[l] <= type_caps[l] = {type_caps} and "
+                    f"{key}[0] >= 1 (the own row), got {mlp_rows}"
                 )
-            self.n_train: list[int] | None = n_train
+            #: Rows the MLP reads per type block.
+            self.mlp_rows: list[int] | None = mlp_rows
             offsets = [sum(type_caps[:l]) for l in range(len(type_caps))]
-            rows = [o + i for o, n in zip(offsets, n_train, strict=True) for i in range(n)]
-            encoder: nn.Module = _MLPEncoder(rows, n_features, n_actions, hidden_dim)
+            rows = [o + i for o, n in zip(offsets, mlp_rows, strict=True) for i in range(n)]
+            encoder: nn.Module = _MLPEncoder(rows, n_features, n_actions, rnn_input_dim)
         else:
             n_heads = _positive_int(cfg, "n_heads", _DEFAULT_N_HEADS)
-            if hidden_dim % n_heads:
+            embed_dim = _positive_int(cfg, "attn_embed_dim", _DEFAULT_ATTN_EMBED_DIM)
+            if embed_dim % n_heads:
                 raise ValueError(
-                    f"model_config['hidden_dim'] ({hidden_dim}) must be divisible by model_config['n_heads'] "
+                    f"model_config['attn_embed_dim'] ({embed_dim}) must be divisible by model_config['n_heads'] "
                     f"({n_heads})"
                 )
             relative = cfg.get("relative_features", 0)
@@ -243,12 +267,16 @@ class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI
                 raise ValueError(
                     f"model_config['relative_features'] must be an int in [0, {n_features}], got {relative!r}"
                 )
-            self.n_train = None
-            encoder = _AttentionEncoder(n_features, n_actions, hidden_dim, n_heads, relative)
+            self.mlp_rows = None
+            encoder = _AttentionEncoder(n_features, n_actions, embed_dim, rnn_input_dim, n_heads, relative)
 
         #: The sub-networks: encoder (per step, batched over T), GRU cell, Q head.
         self.nets = nn.ModuleDict(
-            {"encoder": encoder, "gru": nn.GRUCell(hidden_dim, hidden_dim), "head": nn.Linear(hidden_dim, n_actions)}
+            {
+                "encoder": encoder,
+                "gru": nn.GRUCell(rnn_input_dim, rnn_hidden_dim),
+                "head": nn.Linear(rnn_hidden_dim, n_actions),
+            }
         )
 
     # ------------------------------------------------------------------ state

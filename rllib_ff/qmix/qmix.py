@@ -11,14 +11,28 @@ every agent; the mixer (``MIXER_MODULE``) is a learner-only module. Each ``train
    only numpy arrays back;
 2. adds them to the episode replay (capacity in episodes);
 3. once the replay holds ``train_batch_size`` episodes, runs ``num_updates_per_iteration``
-   updates on batches of ``train_batch_size`` episodes (double-Q 1-step TD, RMSprop, gradient
-   clipping) and copies the target networks every ``target_network_update_freq`` episodes;
+   (default 8, the reference's ``training_iters``) updates on batches of ``train_batch_size``
+   episodes (rewards z-scored over the batch when ``reward_standardization``, double-Q 1-step TD,
+   RMSprop, gradient clipping) and copies the target networks every ``target_network_update_freq``
+   episodes;
 4. broadcasts the new weights and the scheduled epsilon.
 
 Training knobs follow RLlib's DQN names where one exists: ``lr``, ``gamma``, ``double_q``,
 ``grad_clip``, ``epsilon`` (``[[env_step, value], ...]``, piecewise linear),
 ``target_network_update_freq`` (in episodes here, as in the paper), ``replay_buffer_config``
 (``{"capacity": <episodes>}``), ``train_batch_size`` (episodes per update).
+
+Defaults are the reference code's (the paper's appendix agrees): RMSprop (alpha 0.99, eps 1e-5),
+lr 3e-4, gamma 0.99, grad-norm clip 10, target copy every 200 episodes, replay 5000 episodes,
+batch 32 episodes, 8 updates per sampled batch, reward standardization on; agent widths
+``rnn_input_dim`` (fc before the GRU) and ``rnn_hidden_dim`` (GRU), attention embed 128 with 4
+heads; mixer embed 32, hypernet embed 128. ``tune_configs/defaults/`` holds the per-(env, method)
+values.
+
+FlickerFusion (:meth:`QMIXConfig.flicker_fusion`) puts :class:`rllib_ff.connectors.EntityDropout`
+first in the env-to-module pipeline, with the training draw ``train_draw`` and the evaluation rule
+``mode``; on an MPEv2 env it also turns on the env option ``composition_weights="flicker_fusion"``
+for the training env runners (never for evaluation), as the reference trains FlickerFusion.
 """
 
 from __future__ import annotations
@@ -46,6 +60,7 @@ from ray.rllib.utils.metrics import (
     TIMERS,
 )
 
+from rllib_ff.connectors.entity_dropout import MODES, TRAIN_DRAWS
 from rllib_ff.contract import EnvInfo, check_spaces, inspect_env, resolve_n_train
 from rllib_ff.modules import MixerModule, QMIXAgentModule
 from rllib_ff.qmix.constants import (
@@ -64,8 +79,14 @@ from rllib_ff.qmix.episodes import episode_to_arrays, team_return
 from rllib_ff.qmix.replay import EpisodeReplayBuffer
 
 MPEV2_PREFIX = "mpev2/"
-#: FlickerFusion modes: the paper's domain-aware dropout and its "without DA" ablation.
-FF_MODES = ("domain_aware", "uniform")
+#: FlickerFusion evaluation rules: the paper's domain-aware dropout and its "without DA" ablation.
+FF_MODES = MODES
+#: FlickerFusion training draws: per episode (the reference code) and per step (the paper's text).
+FF_TRAIN_DRAWS = TRAIN_DRAWS
+#: Keys of ``flicker_fusion_config``.
+FF_KEYS = ("enabled", "mode", "train_draw", "n_train")
+#: MPEv2 env option choosing the reset-composition weights (training runners of FlickerFusion).
+COMPOSITION_WEIGHTS_KEY = "composition_weights"
 _UNSET = object()
 #: Evaluation seeds start here (plus the training seed): never the training episodes' seeds.
 EVAL_SEED_OFFSET = 10_000
@@ -87,7 +108,7 @@ def piecewise_linear(schedule: Sequence[Sequence[float]], t: float) -> float:
 
 
 class QMIXConfig(AlgorithmConfig):
-    """Configuration of :class:`QMIX` (defaults: SPEC.md section 6, the paper's appendix)."""
+    """Configuration of :class:`QMIX` (defaults: the reference code's, see the module docstring)."""
 
     def __init__(self, algo_class: type | None = None) -> None:
         super().__init__(algo_class=algo_class or QMIX)
@@ -109,12 +130,15 @@ class QMIXConfig(AlgorithmConfig):
         self.target_network_update_freq = 200  # episodes
         self.replay_buffer_config = {"capacity": 5000}  # episodes
         self.train_batch_size = 32  # episodes per update
-        self.num_updates_per_iteration = 1
+        self.num_updates_per_iteration = 8  # gradient updates per sampled batch (reference: training_iters)
+        self.reward_standardization = True  # z-score the batch's rewards before the TD target
         self.rmsprop_alpha = 0.99
         self.rmsprop_eps = 1e-5
         # Model.
         self.backbone = "mlp"
-        self.hidden_dim = 64
+        self.rnn_input_dim = 64  # fc width before the GRU
+        self.rnn_hidden_dim = 64  # GRU state width
+        self.attn_embed_dim = 128  # attention: token / attention width
         self.n_heads = 4
         self.relative_features = 0  # attention: trailing feature columns also given relative to self
         self.mixer = "qmix"
@@ -123,7 +147,12 @@ class QMIXConfig(AlgorithmConfig):
         self.hypernet_activation = "abs"
         self.n_train: Mapping[str, int] | Sequence[int] | None = None
         # FlickerFusion (entity dropout in front of the agent network); see flicker_fusion().
-        self.flicker_fusion_config: dict[str, Any] = {"enabled": False, "mode": FF_MODES[0], "n_train": None}
+        self.flicker_fusion_config: dict[str, Any] = {
+            "enabled": False,
+            "mode": FF_MODES[0],
+            "train_draw": FF_TRAIN_DRAWS[0],
+            "n_train": None,
+        }
         # Checkpoints: like RLlib's DQN, the replay is not stored unless asked (it is large).
         self.store_buffer_in_checkpoints = False
         # Evaluation: greedy, in the env's evaluation entry window.
@@ -144,12 +173,15 @@ class QMIXConfig(AlgorithmConfig):
         epsilon: Sequence[Sequence[float]] | None = NotProvided,
         target_network_update_freq: int | None = NotProvided,
         num_updates_per_iteration: int | None = NotProvided,
+        reward_standardization: bool | None = NotProvided,
         num_episodes_per_sample: int | None = NotProvided,
         overlap_sampling: bool | None = NotProvided,
         rmsprop_alpha: float | None = NotProvided,
         rmsprop_eps: float | None = NotProvided,
         backbone: str | None = NotProvided,
-        hidden_dim: int | None = NotProvided,
+        rnn_input_dim: int | None = NotProvided,
+        rnn_hidden_dim: int | None = NotProvided,
+        attn_embed_dim: int | None = NotProvided,
         n_heads: int | None = NotProvided,
         relative_features: int | None = NotProvided,
         mixer: str | None = NotProvided,
@@ -173,17 +205,22 @@ class QMIXConfig(AlgorithmConfig):
         *,
         enabled: bool | None = NotProvided,
         mode: str | None = NotProvided,
+        train_draw: str | None = NotProvided,
         n_train: Mapping[str, int] | Sequence[int] | None = NotProvided,
     ) -> QMIXConfig:
         """FlickerFusion: an ``EntityDropout`` connector in front of the agent network.
 
         Args:
             enabled: turn it on (default off: plain QMIX).
-            mode: ``"domain_aware"`` (the paper's method) or ``"uniform"`` (its "without DA"
-                ablation).
+            mode: the evaluation rule, ``"domain_aware"`` (DAED, the paper's method: drop the
+                excess over ``n_train``) or ``"uniform"`` (the reference's "without DA" ablation:
+                one count per episode and type, ``U{0..max(0, n_max - n_train)}``).
+            train_draw: ``"episode"`` (default, the reference code: counts drawn once per episode
+                from the cap table) or ``"step"`` (the paper's Algorithm 1 text, an ablation: a
+                fresh ``U{0..n}`` count every step).
             n_train: in-domain maximum per entity type; default: the env's (``mpev2.n_train``).
         """
-        for name, value in (("enabled", enabled), ("mode", mode), ("n_train", n_train)):
+        for name, value in (("enabled", enabled), ("mode", mode), ("train_draw", train_draw), ("n_train", n_train)):
             if value is not NotProvided:
                 self.flicker_fusion_config[name] = value
         return self
@@ -201,26 +238,80 @@ class QMIXConfig(AlgorithmConfig):
         )
         return info.type_caps, n_train
 
+    def mpev2_env_name(self) -> str | None:
+        """The MPEv2 env name (``"spread"``, ...) of ``self.env``, None for another env."""
+        if isinstance(self.env, str) and self.env.startswith(MPEV2_PREFIX):
+            return self.env[len(MPEV2_PREFIX) :]
+        from mpev2 import MPEv2Env
+
+        if self.env is MPEv2Env:
+            return (self.env_config or {}).get("env")
+        return None
+
+    def ff_dropout_kwargs(self, *, domain: Any = None) -> dict[str, Any] | None:
+        """``DropoutLayout`` / ``EntityDropout`` arguments when FlickerFusion is on, else None.
+
+        ``domain`` (default: ``env_config["domain"]``, else in-domain) gives ``intra_max`` for the
+        "without DA" rule; MPEv2 envs get their cap table (targets and decoys never dropped),
+        other envs the default one with ``intra_max`` 0.
+        """
+        layout = self.ff_layout()
+        if layout is None:
+            return None
+        ff = self.flicker_fusion_config
+        kwargs: dict[str, Any] = {
+            "type_caps": layout[0],
+            "n_train": layout[1],
+            "mode": ff["mode"],
+            "train_draw": ff["train_draw"],
+        }
+        name = self.mpev2_env_name()
+        if name is not None:
+            from rllib_ff.connectors import mpev2_count_caps, mpev2_intra_max
+
+            dom = (self.env_config or {}).get("domain", "in_domain") if domain is None else domain
+            kwargs.update(count_caps=mpev2_count_caps(name), intra_max=mpev2_intra_max(name, dom))
+        return kwargs
+
     @override(AlgorithmConfig)
     def build_env_to_module_connector(self, *args: Any, **kwargs: Any) -> Any:
         pipeline = super().build_env_to_module_connector(*args, **kwargs)
-        layout = self.ff_layout()
-        if layout is not None:
+        dropout = self.ff_dropout_kwargs()
+        if dropout is not None:
             from rllib_ff.connectors import EntityDropout
 
             # First in the pipeline: it rewrites the episode's latest observation, which the
             # default pieces then batch (so replay holds exactly the dropped view).
-            pipeline.prepend(
-                EntityDropout(
-                    type_caps=layout[0], n_train=layout[1], mode=self.flicker_fusion_config["mode"], seed=self.seed
-                )
-            )
+            pipeline.prepend(EntityDropout(**dropout, seed=self.seed))
         return pipeline
+
+    def _set_composition_weights(self) -> None:
+        """FlickerFusion on MPEv2: ``composition_weights="flicker_fusion"`` for training env runners
+        (unless set explicitly), ``"uniform"`` for evaluation; plain QMIX leaves the env alone."""
+        if not self.flicker_fusion_config.get("enabled") or self.mpev2_env_name() is None:
+            return
+        env_config = dict(self.env_config or {})
+        if self.in_evaluation:
+            env_config[COMPOSITION_WEIGHTS_KEY] = "uniform"
+        else:
+            env_config.setdefault(COMPOSITION_WEIGHTS_KEY, "flicker_fusion")
+        self.env_config = env_config
+
+    @override(AlgorithmConfig)
+    def get_evaluation_config_object(self) -> AlgorithmConfig | None:
+        cfg = super().get_evaluation_config_object()
+        if isinstance(cfg, QMIXConfig):
+            frozen = cfg._is_frozen
+            cfg._is_frozen = False
+            cfg._set_composition_weights()
+            cfg._is_frozen = frozen
+        return cfg
 
     # ------------------------------------------------------------------ validation
     @override(AlgorithmConfig)
     def validate(self) -> None:
         super().validate()
+        self._set_composition_weights()  # before env_info() caches the env built from env_config
         self._validate_qmix()
 
     def _validate_qmix(self) -> None:
@@ -239,10 +330,10 @@ class QMIXConfig(AlgorithmConfig):
 
         choice("backbone", BACKBONES)
         ff = self.flicker_fusion_config
-        unknown_ff = set(ff) - {"enabled", "mode", "n_train"}
+        unknown_ff = set(ff) - set(FF_KEYS)
         if unknown_ff:
             raise ValueError(
-                f"QMIXConfig.flicker_fusion: unknown key(s) {sorted(unknown_ff)}; allowed: enabled, mode, n_train"
+                f"QMIXConfig.flicker_fusion: unknown key(s) {sorted(unknown_ff)}; allowed: {', '.join(FF_KEYS)}"
             )
         if not isinstance(ff.get("enabled"), bool):
             raise ValueError(f"QMIXConfig.flicker_fusion(enabled=...) must be a bool, got {ff.get('enabled')!r}")
@@ -250,9 +341,27 @@ class QMIXConfig(AlgorithmConfig):
             raise ValueError(
                 f"QMIXConfig.flicker_fusion(mode={ff.get('mode')!r}) is not allowed; allowed: {list(FF_MODES)}"
             )
+        if ff.get("train_draw") not in FF_TRAIN_DRAWS:
+            raise ValueError(
+                f"QMIXConfig.flicker_fusion(train_draw={ff.get('train_draw')!r}) is not allowed; "
+                f"allowed: {list(FF_TRAIN_DRAWS)}"
+            )
+        if not isinstance(self.reward_standardization, bool):
+            raise ValueError(
+                f"QMIXConfig.reward_standardization={self.reward_standardization!r} is not allowed; "
+                "allowed: [True, False]"
+            )
         choice("mixer", MIXERS)
         choice("hypernet_activation", HYPERNET_ACTIVATIONS)
-        for field in ("hidden_dim", "n_heads", "mixing_embed_dim", "hypernet_embed_dim", "train_batch_size"):
+        for field in (
+            "rnn_input_dim",
+            "rnn_hidden_dim",
+            "attn_embed_dim",
+            "n_heads",
+            "mixing_embed_dim",
+            "hypernet_embed_dim",
+            "train_batch_size",
+        ):
             positive(field)
         for field in ("target_network_update_freq", "num_updates_per_iteration"):
             positive(field)
@@ -263,8 +372,10 @@ class QMIXConfig(AlgorithmConfig):
             raise ValueError(f"QMIXConfig.gamma must be in [0, 1], got {self.gamma!r}")
         if self.grad_clip is not None:
             positive("grad_clip", integer=False)
-        if self.backbone == "attention" and self.hidden_dim % self.n_heads:
-            raise ValueError(f"QMIXConfig.hidden_dim={self.hidden_dim} must be divisible by n_heads={self.n_heads}")
+        if self.backbone == "attention" and self.attn_embed_dim % self.n_heads:
+            raise ValueError(
+                f"QMIXConfig.attn_embed_dim={self.attn_embed_dim} must be divisible by n_heads={self.n_heads}"
+            )
         capacity = (self.replay_buffer_config or {}).get("capacity")
         positive("replay_buffer_config['capacity']", capacity)  # None (missing) fails here too
         extra = set(self.replay_buffer_config) - {"capacity"}
@@ -333,14 +444,21 @@ class QMIXConfig(AlgorithmConfig):
         return RLModuleSpec(module_class=QMIXAgentModule, model_config=self.agent_model_config())
 
     def agent_model_config(self) -> dict[str, Any]:
+        """The agent module's ``model_config``. The MLP reads ``mlp_rows[l]`` rows of every type block:
+        with FlickerFusion ``n_train`` (its packed kept rows, the in-domain size), without it every
+        capacity slot (plain QMIX-MLP; absent entities are zero rows)."""
         info = self.env_info()
+        ff = self.ff_layout()
         return {
             "backbone": self.backbone,
-            "hidden_dim": self.hidden_dim,
+            "rnn_input_dim": self.rnn_input_dim,
+            "rnn_hidden_dim": self.rnn_hidden_dim,
+            "attn_embed_dim": self.attn_embed_dim,
             "n_heads": self.n_heads,
             "relative_features": self.relative_features,
             "type_caps": list(info.type_caps),
             "n_train": list(info.n_train),
+            "mlp_rows": list(info.type_caps) if ff is None else list(ff[1]),
         }
 
     def mixer_model_config(self) -> dict[str, Any]:
@@ -509,7 +627,7 @@ class QMIX(Algorithm):
         factory = self.evaluation_env_factory(domain=domain)
         episodes = int(cfg.evaluation_duration)
         seed = int(cfg.seed or 0) + EVAL_SEED_OFFSET if seed is None else int(seed)
-        transform = self.evaluation_obs_transform()
+        transform = self.evaluation_obs_transform(domain=domain)
         (returns,) = self._on_learners(
             lambda learner: run_episodes(
                 learner.module[AGENT_MODULE], factory, episodes=episodes, seed=seed, obs_transform=transform
@@ -524,14 +642,16 @@ class QMIX(Algorithm):
         }
         return {EVALUATION_RESULTS: {ENV_RUNNER_RESULTS: stats}}
 
-    def evaluation_obs_transform(self) -> Any:
-        """FlickerFusion's evaluation-mode dropout when it is on, else None (plain QMIX)."""
-        layout = self.config.ff_layout()
-        if layout is None:
+    def evaluation_obs_transform(self, *, domain: Any = None) -> Any:
+        """FlickerFusion's evaluation-mode dropout (``mode``'s rule in ``domain``, default the
+        evaluation config's) when it is on, else None (plain QMIX)."""
+        cfg = self.config.get_evaluation_config_object() or self.config
+        kwargs = cfg.ff_dropout_kwargs(domain=domain)
+        if kwargs is None:
             return None
         from rllib_ff.connectors import entity_dropout_obs_transform
 
-        return entity_dropout_obs_transform(*layout, self.config.flicker_fusion_config["mode"], explore=False)
+        return entity_dropout_obs_transform(**kwargs, explore=False)
 
     # ------------------------------------------------------------------ checkpoints
     @override(Algorithm)

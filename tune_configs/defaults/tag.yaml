@@ -1,7 +1,9 @@
-# QMIX defaults for MPEv2 tag (paper appendix "Hyperparameters", SPEC.md section 6).
-# Keys are QMIXConfig attribute names; `mlp` / `attention` override `common` per backbone.
-# tests/test_configs.py checks that every key is a QMIXConfig attribute and that `common`
-# equals QMIXConfig's code defaults except the per-env keys (epsilon, num_envs_per_env_runner).
+# QMIX defaults for MPEv2 tag: the reference code's configs (the paper's appendix agrees).
+# Keys are QMIXConfig attribute names. `common` holds both backbones' values, `mlp` / `attention`
+# the per-backbone ones, and one section per method (qmix_mlp, ff_mlp, qmix_attention, ff_attention;
+# the *_noda methods use their FlickerFusion method's section) the per-(env, method) values:
+# exploration, learning rate and the two agent widths. tests/test_configs.py checks every key, that
+# `common` equals QMIXConfig's code defaults except num_envs_per_env_runner, and the method table.
 budget:
   total_env_steps: 3000000  # training budget per run (paper: 3M env steps)
   test_interval: 20000  # env steps between greedy in-domain evaluations
@@ -10,23 +12,40 @@ common:
   gamma: 0.99  # discount
   double_q: true  # double Q-learning targets
   grad_clip: 10.0  # global gradient-norm clip
-  epsilon: [[0, 1.0], [4000000, 0.3]]  # [[env_step, value], ...] piecewise-linear exploration
   target_network_update_freq: 200  # episodes between target-network copies
   replay_buffer_config: {capacity: 5000}  # replay capacity in whole episodes
   train_batch_size: 32  # episodes per update
-  num_envs_per_env_runner: 32  # parallel envs (paper: "number of parallel envs")
+  num_updates_per_iteration: 8  # gradient updates per sampled batch of parallel episodes (reference: training_iters)
+  reward_standardization: true  # z-score the batch's rewards before the TD target (reference: on)
+  num_envs_per_env_runner: 32  # parallel envs (reference: batch_size_run)
   mixer: qmix  # monotonic hypernetwork mixer
   mixing_embed_dim: 32  # mixer embedding size
   hypernet_embed_dim: 128  # hypernetwork hidden size
   rmsprop_alpha: 0.99  # RMSprop smoothing
   rmsprop_eps: 1.0e-05  # RMSprop epsilon
 mlp:
-  lr: 0.0005  # RMSprop learning rate
-  hidden_dim: 128  # GRU hidden size
   hypernet_activation: abs  # mixing-weight activation
   relative_features: 0  # not used by the MLP (it reads the rows as they are)
 attention:
-  lr: 0.0003  # RMSprop learning rate
-  hidden_dim: 128  # token / GRU hidden size
-  hypernet_activation: abs  # mixing-weight activation (paper table)
+  hypernet_activation: softmax  # mixing-weight activation (paper table)
   relative_features: 4  # MPEv2 rows end with pos (2) and vel (2): also given relative to the agent
+qmix_mlp:
+  epsilon: [[0, 1.0], [4000000, 0.3]]  # [[env_step, value], ...] linear from 1.0 to 0.3 over 4000000 steps (anneals past the 3M budget: epsilon ends near 0.43, as the reference ran)
+  lr: 0.0005  # RMSprop learning rate
+  rnn_input_dim: 128  # width of the fc layer in front of the GRU (MLP input -> fc)
+  rnn_hidden_dim: 128  # GRU state width
+ff_mlp:
+  epsilon: [[0, 1.0], [4000000, 0.3]]  # [[env_step, value], ...] linear from 1.0 to 0.3 over 4000000 steps (anneals past the 3M budget: epsilon ends near 0.43, as the reference ran)
+  lr: 0.0005  # RMSprop learning rate
+  rnn_input_dim: 128  # width of the fc layer in front of the GRU (MLP input -> fc)
+  rnn_hidden_dim: 128  # GRU state width
+qmix_attention:
+  epsilon: [[0, 1.0], [4000000, 0.3]]  # [[env_step, value], ...] linear from 1.0 to 0.3 over 4000000 steps (anneals past the 3M budget: epsilon ends near 0.43, as the reference ran)
+  lr: 0.0005  # RMSprop learning rate
+  rnn_input_dim: 128  # width of the fc layer in front of the GRU (attention output -> fc)
+  rnn_hidden_dim: 128  # GRU state width
+ff_attention:
+  epsilon: [[0, 1.0], [4000000, 0.3]]  # [[env_step, value], ...] linear from 1.0 to 0.3 over 4000000 steps (anneals past the 3M budget: epsilon ends near 0.43, as the reference ran)
+  lr: 0.0005  # RMSprop learning rate
+  rnn_input_dim: 128  # width of the fc layer in front of the GRU (attention output -> fc)
+  rnn_hidden_dim: 128  # GRU state width

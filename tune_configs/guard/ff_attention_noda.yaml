@@ -5,7 +5,7 @@
 # Everything else comes from tune_configs/defaults/guard.yaml.
 env: guard  # MPEv2 env the trials train on (always in-domain)
 method: ff_attention_noda  # method name from rllib_ff.configs.METHODS
-num_samples: 1  # repeats of the grid: 1 = each of its 6 (lr, hidden_dim) points once (equal for all methods of this env)
+num_samples: 1  # repeats of the grid: 1 = each of its 6 (lr, rnn_hidden_dim) points once (equal for all methods of this env)
 metric: eval_team_return_mean  # tuning metric: greedy in-domain team return (OOD stays unseen)
 mode: max  # maximise the metric
 budget:  # per-trial budget = tune_configs/defaults/guard.yaml's (paper: 3M steps, fixed a priori)
@@ -14,5 +14,5 @@ budget:  # per-trial budget = tune_configs/defaults/guard.yaml's (paper: 3M step
   test_episodes: 15  # episodes per evaluation
 search_space:  # QMIXConfig training field -> exactly one sampler (grid: every value is tried)
   lr: {grid: [0.0003, 0.0005]}  # RMSprop learning rate: the paper's two values (Guard: MLP 3e-4, attention 3e-4)
-  hidden_dim: {grid: [64, 128, 256]}  # GRU (attention: token) hidden size; Guard: MLP 64 (ours 256), attention 64 (ours 128)
+  rnn_hidden_dim: {grid: [64, 128, 256]}  # GRU state width (rnn_input_dim: the method's defaults); Guard: MLP 64 (ours 256), attention 64 (ours 128)
 fixed: {}  # QMIXConfig values held fixed on top of tune_configs/defaults/guard.yaml (none)

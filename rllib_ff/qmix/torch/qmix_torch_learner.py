@@ -5,6 +5,10 @@ A actions): observations ``[B, T+1, N, ...]``, ``actions [B, T, N]``, ``reward [
 ``active [B, T+1, N]`` (the agent acts at t), ``present [B, T+1, N]`` (it has an observation),
 ``terminated [B, T]``, ``filled [B, T]``, ``state [B, T+1, E, F]``, ``state_mask [B, T+1, E]``.
 
+Rewards: with ``reward_standardization`` (default) the batch's rewards are z-scored over all its
+filled steps, ``r <- (r - mean) / (std + 1e-5)`` (``std`` with Bessel's correction, as
+``torch.std``; the reference code's), before the TD target; see :func:`standardize_rewards`.
+
 Loss: ``Q_tot(t) = mix(Q_a(tau_t, u_t) for active a, s_t)``;
 ``y_t = r_t + gamma (1 - terminated_t) mix_target(Q_target_a(tau_{t+1}, u*) for active a, s_{t+1})``
 with ``u* = argmax Q_a(tau_{t+1})`` of the live network when ``double_q`` (else argmax of the
@@ -119,7 +123,10 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
         with torch.no_grad():
             next_tot = mixer.mix_target(next_q, state[:, 1:], active[:, 1:])
             not_done = 1.0 - b[C.TERMINATED].float()
-            targets = b[C.REWARD].float() + self.config.gamma * not_done * next_tot
+            reward = b[C.REWARD].float()
+            if self.config.reward_standardization:
+                reward = standardize_rewards(reward, b[C.FILLED].bool())
+            targets = reward + self.config.gamma * not_done * next_tot
         mask = (b[C.FILLED].bool() & active[:, :-1].any(-1)).float()
         td = (q_tot - targets) * mask
         loss = (td**2).sum() / mask.sum().clamp(min=1.0)
@@ -130,6 +137,20 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
         self.metrics.log_value((ALL_MODULES, TD_LOSS), float(loss.detach()), window=1)
         self.metrics.log_value((ALL_MODULES, Q_TOT_MEAN), float((q_tot.detach() * mask).sum()) / denom, window=1)
         self.metrics.log_value((ALL_MODULES, TARGET_MEAN), float((targets * mask).sum()) / denom, window=1)
+
+
+#: Added to the standard deviation of :func:`standardize_rewards` (the reference code's).
+REWARD_STD_EPS = 1e-5
+
+
+def standardize_rewards(reward: torch.Tensor, filled: torch.Tensor) -> torch.Tensor:
+    """``(r - mean) / (std + 1e-5)`` with mean and std (Bessel-corrected) over the filled steps of
+    the whole batch; unfilled steps become 0."""
+    values = reward[filled]
+    if values.numel() < 2:  # r - mean is 0 (one step) or there is nothing to standardize
+        return torch.zeros_like(reward)
+    z = (reward - values.mean()) / (values.std() + REWARD_STD_EPS)
+    return torch.where(filled, z, reward.new_zeros(()))
 
 
 #: Batch keys with an agent axis at dim 2 (``[B, T(+1), N, ...]``).
