@@ -486,6 +486,27 @@ def test_connector_without_da_rule_per_episode():
             assert len(seen[0] | seen[1]) > 1, (domain, seen)
 
 
+def test_mpev2_count_caps_pickle():
+    """Connector arguments travel with checkpoints and to remote runners."""
+    import pickle
+
+    from rllib_ff.connectors import mpev2_count_caps
+
+    caps = mpev2_count_caps("adversary")
+    assert (
+        pickle.loads(pickle.dumps(caps))
+        == caps
+        == [
+            {1: (0, 0), 2: (0, 1), 3: (1, 1)},
+            {1: (0, 0), 2: (1, 1), 3: (2, 1)},
+            None,
+            None,
+        ]
+    )
+    connector = EntityDropout(type_caps=(8, 8, 3, 3), n_train=(4, 4, 3, 3), count_caps=caps)
+    assert pickle.loads(pickle.dumps(connector.get_ctor_args_and_kwargs()))[1]["count_caps"] == caps
+
+
 def test_transform_holds_one_episode_state():
     """EntityDropoutTransform: start_episode() re-draws; within an episode the "without DA" count
     stays, whatever the composition."""

@@ -96,7 +96,8 @@ def mpev2_count_caps(env: str) -> list[Mapping[int, tuple[int, int]] | None]:
     """``count_caps`` of MPEv2 ``env`` in type order (None: a type that is never dropped)."""
     import mpev2
 
-    return list(mpev2.domains.ff_count_caps(env).values())
+    # Plain dicts: connector arguments are pickled with checkpoints (a mappingproxy is not).
+    return [None if t is None else dict(t) for t in mpev2.domains.ff_count_caps(env).values()]
 
 
 def mpev2_intra_max(env: str, domain: Any = "in_domain") -> list[int]:
