@@ -29,9 +29,11 @@ interrupted benchmark has the methods equally far):
 1. trains ``build_config(env, method, seed=seed, overrides=plan.overrides)`` in-domain with
    ``rllib_ff.experiment.run(..., eval_domains=("in_domain", "ood1", "ood2"))`` into
    ``<out>/<name>/runs/<env>/<method>/seed<seed>/`` (``eval.csv``: the periodic greedy
-   evaluation in every domain; ``checkpoint``; ``run.json``: the run's spec). A run whose
-   checkpoint exists is skipped (checkpoints are written atomically, so it is complete); if its
-   ``run.json`` differs from the plan's spec for it, that is a ``ValueError`` (use another name);
+   evaluation in every domain; ``checkpoint``, saved at every periodic evaluation; ``run.json``:
+   the run's spec). A finished run (its checkpoint says so: ``rllib_ff.experiment.is_finished``)
+   is skipped; an unfinished one (killed mid-training) is trained again from its start, so each
+   run's data comes from one uninterrupted training; if its ``run.json`` differs from the plan's
+   spec for it, that is a ``ValueError`` (use another name);
 2. evaluates the final checkpoint with :func:`rllib_ff.evaluate` (the agent module alone,
    greedy, FlickerFusion's dropout for FF methods) in ood1, ood2 and in_domain (for reference),
    ``eval.episodes`` episodes each with reset seeds ``eval.seed + i``, the same for every run,
@@ -496,8 +498,8 @@ def _write_json(path: Path, obj: Any) -> None:
 
 
 def train_run(plan: Plan, env: str, method: str, seed: int, out: Path, *, log: Callable[[str], None]) -> bool:
-    """Train one run into ``out`` unless its checkpoint exists; True if it trained."""
-    from rllib_ff.experiment import CHECKPOINT_DIR, build_config, run
+    """Train one run into ``out`` unless it holds the finished run; True if it trained."""
+    from rllib_ff.experiment import CHECKPOINT_DIR, build_config, is_finished, run
 
     spec = plan.run_spec(env, method, seed)
     spec_path = out / RUN_SPEC
@@ -508,9 +510,11 @@ def train_run(plan: Plan, env: str, method: str, seed: int, out: Path, *, log: C
                 f"{out} holds a run with another spec ({spec_path}: {recorded}) than plan {plan.source} asks for "
                 f"({spec}): give the plan another name or --out, or delete that run"
             )
-    if (out / CHECKPOINT_DIR).is_dir():
-        log(f"[benchmark] {env}/{method}/seed{seed}: checkpoint exists, not trained again")
+    if is_finished(out):
+        log(f"[benchmark] {env}/{method}/seed{seed}: finished run exists, not trained again")
         return False
+    if (out / CHECKPOINT_DIR).is_dir():  # a run killed mid-training: start it again, from scratch
+        log(f"[benchmark] {env}/{method}/seed{seed}: unfinished run (killed?), training it again from the start")
     _write_json(spec_path, spec)
     budget = plan.budget(env)
     config = build_config(env, method, seed=seed, overrides=plan.overrides).evaluation(

@@ -28,7 +28,8 @@ A trial's ``build_config(env, method, overrides=...)`` overrides are
 from __future__ import annotations
 
 import inspect
-from collections.abc import Mapping
+import re
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
@@ -70,9 +71,39 @@ def check_method(method: str) -> Mapping[str, Any]:
     return METHODS[method]
 
 
+class YAMLLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, with YAML 1.2 floats: ``1e-3`` and ``5E4`` are numbers, not strings."""
+
+
+YAMLLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:\d+\.?\d*|\.\d+)[eE][-+]?\d+$"),
+    list("-+0123456789."),
+)
+
+
+def parse_set_items(items: Sequence[str]) -> dict[str, Any]:
+    """``["lr=1e-3", "epsilon=[[0, 1.0], [1000, 0.05]]"]`` -> ``{"lr": 0.001, "epsilon": [...]}``.
+
+    Each value is YAML (with :class:`YAMLLoader`'s numbers); ``ValueError`` naming the item when
+    it is not ``key=value`` or its value is not YAML.
+    """
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"--set expects key=value, got {item!r}")
+        try:
+            out[key] = yaml.load(value, Loader=YAMLLoader)
+        except yaml.YAMLError as e:
+            raise ValueError(f"--set {key}: the value {value!r} is not valid YAML ({e})") from e
+    return out
+
+
 def load_yaml(path: Path) -> dict[str, Any]:
     with open(path) as f:
-        data = yaml.safe_load(f)
+        data = yaml.load(f, Loader=YAMLLoader)
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a mapping at the top level")
     return data

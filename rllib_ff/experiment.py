@@ -3,8 +3,22 @@
 ``build_config(env, method, seed=..., overrides=...)`` gives a ready ``QMIXConfig`` for MPEv2
 ``env`` (training in-domain); ``run(config, total_env_steps=..., test_interval=..., out_dir=...)``
 trains until the budget, evaluates every ``test_interval`` env steps (in-domain, greedy,
-``test_episodes`` episodes), appends each evaluation to ``<out>/eval.csv`` and finally writes
-``<out>/checkpoint``. Files are written atomically (temp file / directory + rename).
+``test_episodes`` episodes), appends each evaluation to ``<out>/eval.csv`` and saves
+``<out>/checkpoint`` after every evaluation (the last one kept; the final one when the budget is
+reached). ``build_config`` merges a partial ``flicker_fusion`` override into the method's setting
+and refuses an override that contradicts the method (``backbone``, ``flicker_fusion.enabled`` /
+``mode``). Files are written atomically (temp file / directory +
+rename), so a crash, a kill or a full disk leaves the previous checkpoint intact.
+
+Each checkpoint carries ``run_state.json`` (:data:`RUN_STATE`): the evaluation rows so far, the
+env steps, the next test point, the budget, the caller's ``spec`` and ``finished``. It is the
+one record of a run's progress: ``eval.csv`` is rewritten from it, and
+``run(..., resume=True)`` continues from it (same budget, same ``spec``, else ``ValueError``):
+the algorithm's state (weights, optimizer, env-step count and so epsilon, the target-network
+clock, the env runners' episode counters; the replay only with ``store_buffer_in_checkpoints``)
+comes back with RLlib's ``restore_from_path``. ``run(..., stop=fn)`` checks ``fn()`` after every
+training iteration; a non-empty reason (e.g. the name of a signal) saves a checkpoint and raises
+:class:`RunInterrupted`. :func:`is_finished` tells whether ``<out>`` holds a finished run.
 
 ``eval.csv`` columns: ``CSV_FIELDS`` (``eval_team_return_mean`` / ``_std``: the greedy evaluation
 in the config's own env, i.e. in-domain, exactly as without ``eval_domains``), then for each
@@ -18,6 +32,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import os
 import shutil
 import sys
@@ -30,12 +45,14 @@ from typing import Any
 import mpev2
 from mpev2.fileio import atomic_file, current_umask
 
-from rllib_ff.configs import FLICKER_FUSION, RUNNER_KEYS, load_defaults, training_overrides
+from rllib_ff.configs import FLICKER_FUSION, METHODS, RUNNER_KEYS, check_method, load_defaults, training_overrides
 from rllib_ff.qmix.constants import EPSILON, TEAM_RETURN_MEAN, TEAM_RETURN_STD
 from rllib_ff.qmix.qmix import QMIXConfig
 
 CHECKPOINT_DIR = "checkpoint"
 EVAL_CSV = "eval.csv"
+#: The run's progress record inside each checkpoint (see the module docstring).
+RUN_STATE = "run_state.json"
 CSV_FIELDS = (
     "env_steps",
     "iteration",
@@ -45,6 +62,8 @@ CSV_FIELDS = (
     "train_team_return_mean",
     "epsilon",
 )
+#: FlickerFusion settings that define a method (``METHODS``): an override may not contradict them.
+METHOD_FF_KEYS = ("enabled", "mode")
 #: Training is always in-domain: ``run`` evaluates this domain unless told otherwise.
 DEFAULT_EVAL_DOMAINS = ("in_domain",)
 
@@ -84,9 +103,25 @@ def build_config(
     """QMIXConfig for MPEv2 ``env`` and ``method`` (``rllib_ff.configs.METHODS``)."""
     import rllib_ff  # noqa: F401 - registers the mpev2/<env> ids
 
-    values = {**training_overrides(env, method), **(overrides or {})}
+    overrides = dict(overrides or {})
+    defaults = training_overrides(env, method)
+    given_ff = overrides.pop(FLICKER_FUSION, None)
+    if given_ff is not None and not isinstance(given_ff, Mapping):
+        raise ValueError(f"override {FLICKER_FUSION} must be a mapping of flicker_fusion() arguments, got {given_ff!r}")
+    given_ff = dict(given_ff or {})
+    method_ff = {"enabled": False, **dict(check_method(method).get(FLICKER_FUSION) or {})}
+    fixed = {"backbone": (defaults["backbone"], overrides.get("backbone"))}
+    fixed.update({f"{FLICKER_FUSION}.{k}": (method_ff.get(k), given_ff.get(k)) for k in METHOD_FF_KEYS})
+    for field, (own, given) in fixed.items():
+        if given is not None and own is not None and given != own:
+            raise ValueError(
+                f"override {field}={given!r} contradicts method {method!r}, which sets {own!r}: "
+                f"choose the method instead (allowed: {list(METHODS)})"
+            )
+    # A partial flicker_fusion override refines the method's setting instead of replacing it.
+    ff = {**dict(defaults.pop(FLICKER_FUSION, None) or {}), **given_ff}
+    values = {**defaults, **overrides}
     runner = {k: values.pop(k) for k in RUNNER_KEYS if k in values}
-    ff = dict(values.pop(FLICKER_FUSION, {}))
     test_episodes = load_defaults(env)["budget"].get("test_episodes", 15)
     return (
         QMIXConfig()
@@ -116,19 +151,38 @@ def init_ray(*, num_cpus: int | None = 2) -> bool:
     return True
 
 
+def check_writable_dir(path: str | os.PathLike) -> Path:
+    """``path`` as a Path if it is, or can be created as, a writable directory; else ``ValueError``.
+
+    Checked before any training starts, so that a bad output location fails in a second.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"output directory {path} exists and is not a directory")
+    existing = next(p for p in (path, *path.parents) if p.exists())
+    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+        raise ValueError(f"output directory {path} cannot be written ({existing} is not a writable directory)")
+    return path
+
+
 def atomic_write_text(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` via a temp file + rename, with normal permissions."""
     with atomic_file(path) as tmp:
         tmp.write_text(text)
 
 
-def save_checkpoint(algo: Any, path: Path) -> Path:
-    """``algo.save_to_path`` into a temp dir, then swap it in: a crash never leaves half a checkpoint."""
+def save_checkpoint(algo: Any, path: Path, *, run_state: Mapping[str, Any] | None = None) -> Path:
+    """``algo.save_to_path`` into a temp dir, then swap it in: a crash never leaves half a checkpoint.
+
+    ``run_state`` is written into the checkpoint as :data:`RUN_STATE` (JSON) before the swap.
+    """
     path = Path(path).resolve()  # RLlib's save_to_path takes URIs: a relative path has no scheme
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}."))
     try:
         algo.save_to_path(str(tmp))
+        if run_state is not None:
+            (tmp / RUN_STATE).write_text(json.dumps(run_state, indent=1) + "\n")
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -152,6 +206,39 @@ def _rows_to_csv(rows: list[dict[str, Any]], fields: Sequence[str] = CSV_FIELDS)
     return buf.getvalue()
 
 
+class RunInterrupted(Exception):
+    """``run(..., stop=...)`` stopped early; the run is saved in ``checkpoint`` at ``env_steps``."""
+
+    def __init__(self, reason: str, *, env_steps: int, checkpoint: Path | None) -> None:
+        where = f"; checkpoint: {checkpoint}" if checkpoint is not None else " (no out_dir: nothing saved)"
+        super().__init__(f"run interrupted ({reason}) at {env_steps} env steps{where}")
+        self.reason, self.env_steps, self.checkpoint = reason, env_steps, checkpoint
+
+
+def read_run_state(out_dir: str | os.PathLike) -> dict[str, Any] | None:
+    """The :data:`RUN_STATE` of ``<out_dir>/checkpoint``, or None if there is no checkpoint.
+
+    ``ValueError`` naming the file when the checkpoint exists but its run state is missing or unreadable.
+    """
+    ckpt = Path(out_dir) / CHECKPOINT_DIR
+    if not ckpt.is_dir():
+        return None
+    path = ckpt / RUN_STATE
+    try:
+        state = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: the checkpoint's run state is missing or unreadable ({e})") from e
+    if not isinstance(state, dict) or not {"rows", "env_steps", "next_test", "finished"} <= set(state):
+        raise ValueError(f"{path}: not a run state (keys rows, env_steps, next_test, finished expected)")
+    return state
+
+
+def is_finished(out_dir: str | os.PathLike) -> bool:
+    """Whether ``out_dir`` holds a run that reached its budget (its checkpoint says ``finished``)."""
+    state = read_run_state(out_dir)
+    return bool(state and state["finished"])
+
+
 def run(
     config: QMIXConfig,
     *,
@@ -161,10 +248,20 @@ def run(
     log: Callable[[str], None] | None = None,
     algo: Any = None,
     eval_domains: Sequence[str] = DEFAULT_EVAL_DOMAINS,
+    resume: bool = False,
+    spec: Mapping[str, Any] | None = None,
+    stop: Callable[[], str | None] | None = None,
 ) -> tuple[Any, list[dict[str, Any]]]:
     """Train to ``total_env_steps``; returns ``(algo, eval rows)``. See the module docstring.
 
-    ``eval_domains``: MPEv2 domains evaluated at every test interval (``eval_<domain>_*`` columns).
+    Args:
+        eval_domains: MPEv2 domains evaluated at every test interval (``eval_<domain>_*`` columns).
+        resume: continue the run saved in ``<out_dir>/checkpoint`` (it must exist and have the same
+            budget, eval domains and ``spec``); without it a run starts from scratch.
+        spec: JSON-able description of the run (e.g. the command's arguments), stored with every
+            checkpoint and compared on ``resume``.
+        stop: called after every training iteration; a non-empty reason saves a checkpoint and
+            raises :class:`RunInterrupted`.
     """
     if total_env_steps <= 0 or test_interval <= 0:
         raise ValueError(f"total_env_steps and test_interval must be positive, got {total_env_steps}, {test_interval}")
@@ -173,10 +270,35 @@ def run(
     trains_in_domain = (config.env_config or {}).get("domain", "in_domain") == "in_domain"
     log = log or (lambda s: print(s, file=sys.stderr, flush=True))
     out = Path(out_dir) if out_dir is not None else None
+    budget = {"total_env_steps": total_env_steps, "test_interval": test_interval, "eval_domains": list(eval_domains)}
+    spec = json.loads(json.dumps(spec)) if spec is not None else None  # as it reads back from JSON
+    saved = _resumable_state(out, budget, spec) if resume else None
     algo = algo or config.build_algo()
     rows: list[dict[str, Any]] = []
-    start = time.time()
-    steps, next_test, last_print = 0, 0, 0.0
+    steps, next_test, wall0 = 0, 0, 0.0
+    if saved is not None:
+        algo.restore_from_path(str((out / CHECKPOINT_DIR).resolve()))
+        rows, steps, next_test, wall0 = saved["rows"], saved["env_steps"], saved["next_test"], saved["wall_s"]
+        log(f"resumed {out / CHECKPOINT_DIR} at {steps} env steps ({len(rows)} evaluations done)")
+        atomic_write_text(out / EVAL_CSV, _rows_to_csv(rows, fields))
+        if saved["finished"]:
+            return algo, rows
+    start = time.time() - wall0
+    last_print = 0.0
+
+    def checkpoint(*, finished: bool) -> None:
+        if out is None:
+            return
+        state = {
+            **budget,
+            "spec": spec,
+            "rows": rows,
+            "env_steps": steps,
+            "next_test": next_test,
+            "wall_s": round(time.time() - start, 1),
+            "finished": finished,
+        }
+        save_checkpoint(algo, out / CHECKPOINT_DIR, run_state=state)
 
     def evaluate(iteration: int, train_result: Mapping[str, Any]) -> None:
         ev = algo.evaluate()["evaluation"]["env_runners"]
@@ -204,12 +326,18 @@ def run(
         if others:
             line += "  " + "  ".join(f"{d}={per_domain[d][TEAM_RETURN_MEAN]:.2f}" for d in others)
         log(line)
+
+    def after_evaluation() -> None:
+        # Checkpoint first, then the CSV: the checkpoint's rows are the record a resume trusts.
+        checkpoint(finished=steps >= total_env_steps)
         if out is not None:
             atomic_write_text(out / EVAL_CSV, _rows_to_csv(rows, fields))
 
     result: Mapping[str, Any] = {}
-    evaluate(0, result)
-    next_test = test_interval
+    if saved is None:
+        evaluate(0, result)
+        next_test = test_interval
+        after_evaluation()
     while steps < total_env_steps:
         result = algo.train()
         steps = int(result["env_runners"]["num_env_steps_sampled_lifetime"])
@@ -222,10 +350,33 @@ def run(
                 f"{steps / max(now, 1e-9):7.0f} steps/s  train team_return {train_return:9.2f}  "
                 f"epsilon {result.get(EPSILON, float('nan')):.3f}"
             )
-        if steps >= next_test or steps >= total_env_steps:
+        evaluated = steps >= next_test or steps >= total_env_steps
+        if evaluated:
             evaluate(result["training_iteration"], result)
-            next_test += test_interval
+            while next_test <= steps:  # one row per interval reached, however far one iteration went
+                next_test += test_interval
+            after_evaluation()
+        if steps < total_env_steps and stop is not None and (reason := stop()):
+            if not evaluated:
+                checkpoint(finished=False)
+            raise RunInterrupted(reason, env_steps=steps, checkpoint=None if out is None else out / CHECKPOINT_DIR)
     if out is not None:
-        save_checkpoint(algo, out / CHECKPOINT_DIR)
         log(f"checkpoint: {out / CHECKPOINT_DIR}")
     return algo, rows
+
+
+def _resumable_state(out: Path | None, budget: Mapping[str, Any], spec: Any) -> dict[str, Any]:
+    """The run state to resume from ``out``; ``ValueError`` saying why it cannot be resumed."""
+    if out is None:
+        raise ValueError("run(resume=True) needs out_dir (the folder of the run to continue)")
+    state = read_run_state(out)
+    if state is None:
+        raise ValueError(f"nothing to resume: {out / CHECKPOINT_DIR} does not exist")
+    recorded = {k: state.get(k) for k in (*budget, "spec")}
+    wanted = {**budget, "spec": spec}
+    diff = sorted(k for k in wanted if recorded[k] != wanted[k])
+    if diff:
+        details = "; ".join(f"{k}: saved {recorded[k]!r}, now {wanted[k]!r}" for k in diff)
+        raise ValueError(f"cannot resume {out}: the run was started with another configuration ({details})")
+    state.setdefault("wall_s", 0.0)
+    return state

@@ -3,8 +3,9 @@
     python scripts/benchmark.py plans/small.yaml [--out runs/benchmark] [--only-report]
 
 Writes ``<out>/<name>/``: ``results.csv``, ``curves.csv``, ``table.md``, ``iqm.md``, ``curves.png``,
-``boxplot.png`` and the runs under ``runs/``; a run whose checkpoint exists is not trained again,
-so an interrupted benchmark continues where it stopped. ``--only-report`` rebuilds the report
+``boxplot.png`` and the runs under ``runs/``; a finished run is not trained again and a run killed
+mid-training is trained again from its start, so an interrupted benchmark continues where it
+stopped (also across sessions: the finished runs' folders are all it needs). ``--only-report`` rebuilds the report
 from the finished runs there (no training, no evaluation). The plan schema and how every number
 is computed: ``rllib_ff/benchmark.py``. Ray: joins ``RAY_ADDRESS`` when set, else starts a local
 2-CPU ray (unless one is already running in this process).

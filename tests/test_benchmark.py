@@ -13,7 +13,6 @@ import importlib.util
 import json
 import os
 import re
-import shutil
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -27,7 +26,7 @@ from PIL import Image
 
 import rllib_ff.benchmark as bm
 from rllib_ff.configs import METHODS
-from rllib_ff.experiment import CSV_FIELDS, EVAL_CSV, build_config, csv_fields, run
+from rllib_ff.experiment import CSV_FIELDS, EVAL_CSV, RUN_STATE, build_config, csv_fields, is_finished, run
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "benchmark.py"
@@ -386,16 +385,22 @@ def test_benchmark_end_to_end(ray_session: None, tmp_path: Path) -> None:
     assert ckpt.stat().st_mtime_ns == mtime
     assert sum("not trained again" in s for s in logs) == 2
     pd.testing.assert_frame_equal(pd.read_csv(bench / "results.csv"), results)
-    # A run killed mid-training (spec and a partial eval.csv, no checkpoint yet) restarts from its
-    # start: its curve is rewritten whole, nothing of the killed attempt is mixed in.
+    # A run killed mid-training (spec, a periodic checkpoint that is not finished, a partial
+    # eval.csv) restarts from its start: its curve is rewritten whole, nothing of the killed
+    # attempt is mixed in.
     killed = bm.run_dir(bench, "spread", "ff_mlp", 0)
-    shutil.rmtree(killed / "checkpoint")
+    state_path = killed / "checkpoint" / RUN_STATE
+    state = json.loads(state_path.read_text())
+    assert state["finished"] and is_finished(killed)
+    state_path.write_text(json.dumps({**state, "finished": False, "rows": state["rows"][:1]}))
     (killed / bm.FINAL_EVAL).unlink()
     fields = csv_fields(bm.EVAL_DOMAINS)
     (killed / EVAL_CSV).write_text(",".join(fields) + "\n" + ",".join(["0"] * len(fields)) + "\n")
+    assert not is_finished(killed)
     logs.clear()
     bm.run_benchmark(bm.load_plan(plan_path), out, log=logs.append)
-    assert sum("not trained again" in s for s in logs) == 1 and (killed / "checkpoint").is_dir()
+    assert sum("not trained again" in s for s in logs) == 1 and is_finished(killed)
+    assert sum("training it again from the start" in s for s in logs) == 1
     ev = pd.read_csv(killed / EVAL_CSV)
     assert len(ev) == 3 and ev["env_steps"].iloc[0] == 0 and ev["env_steps"].iloc[-1] >= 600
     assert (killed / bm.FINAL_EVAL).is_file()
