@@ -49,6 +49,8 @@ TRAIN_RETURN = "train_team_return_mean"
 EVAL_RETURN = "eval_team_return_mean"  # in-domain greedy return (= eval_in_domain_team_return_mean)
 NODE_ID = "node_id"
 REPORT_KEYS = (ENV_STEPS, TRAIN_RETURN, EVAL_RETURN, NODE_ID)
+#: Status of a trial that stopped before its budget without an error (e.g. an interrupted sweep).
+UNFINISHED = "unfinished"
 
 #: ``--smoke``: a budget and fixed values small enough to check the whole pipeline in a minute.
 SMOKE_BUDGET = {"total_env_steps": 800, "test_interval": 400, "test_episodes": 2}
@@ -221,21 +223,44 @@ def restore_tuner(path: str | os.PathLike, *, num_env_runners: int = 1) -> Any:
     )
 
 
+def check_resources(*, num_env_runners: int) -> None:
+    """``ValueError`` if the running Ray cluster cannot place even one trial (it would wait forever)."""
+    import ray
+
+    need = 1 + num_env_runners
+    have = ray.cluster_resources().get("CPU", 0.0)
+    if have < need:
+        raise ValueError(
+            f"each trial needs {need} CPUs (1 for the trial's learner + {num_env_runners} env runner(s), one "
+            f"placement group) but the Ray cluster has {have:g}: give Ray more CPUs (--num-cpus) or use fewer "
+            "--num-env-runners"
+        )
+
+
+def trial_status(row: Mapping[str, Any], cfg: SweepConfig) -> str:
+    """``"ok"`` for a trial that reached the budget, else why not (its error, or ``unfinished``)."""
+    if row["error"]:
+        return row["error"]
+    steps = row[ENV_STEPS] or 0
+    return "ok" if steps >= cfg.budget["total_env_steps"] else UNFINISHED
+
+
 def summarize(results: Any, cfg: SweepConfig) -> list[dict[str, Any]]:
-    """One row per trial: its sampled parameters, final metrics and status, best first."""
+    """One row per trial: its sampled parameters, final metrics and status (:func:`trial_status`),
+    best first."""
     rows = []
     for r in results:
         params = {k: r.config.get(k) for k in sorted(cfg.search_space)}
         metrics = r.metrics or {}
-        rows.append(
-            {
-                **params,
-                ENV_STEPS: metrics.get(ENV_STEPS),
-                cfg.metric: metrics.get(cfg.metric),
-                "error": None if r.error is None else type(r.error).__name__,
-                "path": r.path,
-            }
-        )
+        row = {
+            **params,
+            ENV_STEPS: metrics.get(ENV_STEPS),
+            cfg.metric: metrics.get(cfg.metric),
+            "error": None if r.error is None else type(r.error).__name__,
+            "path": r.path,
+        }
+        row["status"] = trial_status(row, cfg)
+        rows.append(row)
     sign = -1.0 if cfg.mode == "max" else 1.0
     rows.sort(key=lambda row: (row[cfg.metric] is None, sign * (row[cfg.metric] or 0.0)))
     return rows

@@ -29,6 +29,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import mpev2
 
+from rllib_ff.cli import non_negative_int, positive_int
 from rllib_ff.evaluation import EvalResult, agent_module_path, dropout_layout, evaluate, load_agent_module
 from rllib_ff.experiment import atomic_write_text
 
@@ -63,16 +64,6 @@ def dropout_transform(checkpoint: str, env: str, dropout: str) -> Any:
     return entity_dropout_obs_transform(caps, n_train, dropout, explore=False)
 
 
-def positive_int(value: str) -> int:
-    try:
-        n = int(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive int, got {value!r}") from None
-    if n <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive int, got {value!r}")
-    return n
-
-
 def format_table(results: list[EvalResult]) -> str:
     rows = [HEADER] + [
         (
@@ -102,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         help=f"comma-separated, from {','.join(mpev2.DOMAINS)} (default: all)",
     )
     p.add_argument("--episodes", type=positive_int, default=15, help="episodes per domain")
-    p.add_argument("--seed", type=int, default=0, help="episode i of every domain is reset with seed + i")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="episode i of every domain is reset with seed + i")
     p.add_argument("--out", default=None, help="JSON file to write (optional)")
     p.add_argument(
         "--dropout",

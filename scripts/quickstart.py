@@ -24,6 +24,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import mpev2
 
+from rllib_ff.cli import non_negative_int, positive_int
 from rllib_ff.configs import METHODS
 from rllib_ff.evaluation import evaluate
 from rllib_ff.experiment import CHECKPOINT_DIR, atomic_write_text, build_config, init_ray, run
@@ -37,9 +38,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="spread", choices=mpev2.ENVS)
     p.add_argument("--methods", default="qmix_mlp,ff_mlp", help=f"comma-separated, from {list(METHODS)}")
-    p.add_argument("--steps", type=int, default=150_000)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--episodes", type=int, default=15)
+    p.add_argument("--steps", type=positive_int, default=150_000)
+    p.add_argument("--seed", type=non_negative_int, default=0)
+    p.add_argument("--episodes", type=positive_int, default=15)
     p.add_argument("--out", default="runs/quickstart")
     args = p.parse_args(argv)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]

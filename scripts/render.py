@@ -34,6 +34,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fps", type=int, default=10)
     p.add_argument("--checkpoint", default=None, help="an rllib_ff checkpoint: render the trained team")
     args = p.parse_args(argv)
+    # Checked here rather than with rllib_ff.cli's types: a random rollout needs no rllib_ff (nor Ray).
+    if args.fps < 1:
+        p.error(f"--fps must be an int >= 1, got {args.fps}")
+    if args.seed < 0:
+        p.error(f"--seed must be an int >= 0, got {args.seed}")
     if not args.out.lower().endswith((".gif", ".mp4")):
         p.error(f"--out must end in .gif or .mp4, got {args.out!r}")
     if args.checkpoint:

@@ -27,9 +27,10 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+from rllib_ff.cli import non_negative_int, positive_int
 from rllib_ff.configs import METRICS, load_sweep_config
 from rllib_ff.experiment import atomic_write_text, init_ray
-from rllib_ff.sweep import make_tuner, restore_tuner, smoke_config, summarize
+from rllib_ff.sweep import check_resources, make_tuner, restore_tuner, smoke_config, summarize
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -40,11 +41,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--storage", default="results/sweeps", help="experiment storage directory (or URI)")
     p.add_argument("--name", default=None, help="experiment name (default <env>_<method>[_smoke])")
     p.add_argument("--metric", default=None, choices=METRICS, help="tuning metric (default: the config's)")
-    p.add_argument("--seed", type=int, default=0, help="training seed of every trial")
-    p.add_argument("--num-env-runners", type=int, default=1)
-    p.add_argument("--num-cpus", type=int, default=None, help="local Ray CPUs (ignored with RAY_ADDRESS)")
-    p.add_argument("--max-failures", type=int, default=2, help="retries per trial from its latest checkpoint")
-    p.add_argument("--max-concurrent", type=int, default=None, help="trials at once (default: as resources fit)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="training seed of every trial")
+    p.add_argument("--num-env-runners", type=non_negative_int, default=1)
+    p.add_argument("--num-cpus", type=positive_int, default=None, help="local Ray CPUs (ignored with RAY_ADDRESS)")
+    p.add_argument("--max-failures", type=non_negative_int, default=2, help="retries per trial from its checkpoint")
+    p.add_argument("--max-concurrent", type=positive_int, default=None, help="trials at once (default: as fit)")
     args = p.parse_args(argv)
     try:
         cfg = load_sweep_config(args.config)
@@ -64,6 +65,11 @@ def main(argv: list[str] | None = None) -> int:
     import ray
 
     init_ray(num_cpus=args.num_cpus)
+    try:
+        check_resources(num_env_runners=args.num_env_runners)
+    except ValueError as err:
+        ray.shutdown()
+        raise SystemExit(f"sweep.py: {err}") from None
     try:
         if args.resume:
             tuner = restore_tuner(experiment, num_env_runners=args.num_env_runners)
@@ -86,10 +92,16 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\n{cfg.env} / {cfg.method}: {len(rows)} trials ranked by {cfg.metric} ({cfg.mode})")
     print("".join(f"{k:>14}" for k in [*keys, "env_steps", "metric", "status"]))
     for r in rows:
-        status = r["error"] or "ok"
         metric = "nan" if r[cfg.metric] is None else f"{r[cfg.metric]:.2f}"
-        print("".join(f"{r[k]!s:>14}" for k in keys) + f"{r['env_steps']!s:>14}{metric:>14}{status:>14}")
-    return 1 if any(r["error"] for r in rows) else 0
+        print("".join(f"{r[k]!s:>14}" for k in keys) + f"{r['env_steps']!s:>14}{metric:>14}{r['status']:>14}")
+    failed = [r for r in rows if r["status"] != "ok"]
+    if failed:
+        print(f"\n{len(failed)} of {len(rows)} trials did not finish their budget:", file=sys.stderr)
+        for r in failed:
+            print(f"  {r['status']}: {r['path']}", file=sys.stderr)
+        print(f"continue with: python scripts/sweep.py {args.config} --resume --name {name}", file=sys.stderr)
+        return 1
+    return 0
 
 
 if __name__ == "__main__":

@@ -29,6 +29,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import mpev2
 
+from rllib_ff.cli import non_negative_int, positive_int
 from rllib_ff.configs import METHODS, load_defaults, parse_set_items
 from rllib_ff.experiment import (
     CHECKPOINT_DIR,
@@ -42,26 +43,6 @@ from rllib_ff.experiment import (
 
 #: Exit status of a run stopped by a signal: 128 + the signal's number, as a shell reports it.
 SIGNAL_EXIT = {signal.SIGINT: 130, signal.SIGTERM: 143}
-
-
-def positive_int(value: str) -> int:
-    try:
-        n = int(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive int, got {value!r}") from None
-    if n <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive int, got {n}")
-    return n
-
-
-def non_negative_int(value: str) -> int:
-    try:
-        n = int(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative int, got {value!r}") from None
-    if n < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative int, got {n}")
-    return n
 
 
 def parser() -> argparse.ArgumentParser:

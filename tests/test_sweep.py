@@ -192,3 +192,47 @@ def test_resume_and_overwrite_are_refused_with_the_reason(tmp_path: Path) -> Non
     )
     assert out.returncode != 0 and "exists; pass --resume" in out.stderr, out.stderr[-2000:]
     assert list((storage / "s").iterdir()) == []  # nothing written there
+
+
+def test_sweep_interrupted_by_sigint_exits_nonzero_and_names_unfinished_trials(tmp_path: Path) -> None:
+    config = write_config(tmp_path / "sweep.yaml", [3e-4], budget=LONG_BUDGET)
+    storage = tmp_path / "storage"
+    cmd = sweep_cmd(config, storage, "--name", "stopme", "--num-cpus", "2")
+    proc = subprocess.Popen(
+        cmd,
+        cwd=ROOT,
+        env=sweep_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        deadline = time.time() + 300
+        while not any(len(r) >= 2 for r in trials(storage / "stopme").values()):  # a trial is under way
+            assert proc.poll() is None, proc.stdout.read()[-3000:]
+            assert time.time() < deadline, "the trial did not report in time"
+            time.sleep(0.2)
+        os.kill(proc.pid, signal.SIGINT)  # Ctrl-C in the driver: Tune stops its trials and returns
+        out, _ = proc.communicate(timeout=180)
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    assert proc.returncode == 1, out[-3000:]
+    assert "1 of 1 trials did not finish their budget" in out and "unfinished" in out
+    assert "--resume --name stopme" in out
+    summary = json.loads((storage / "stopme" / "summary.json").read_text())
+    assert [r["status"] for r in summary["trials"]] == ["unfinished"]
+
+
+def test_sweep_whose_trials_cannot_be_placed_fails_with_what_they_need(tmp_path: Path) -> None:
+    config = write_config(tmp_path / "sweep.yaml", [3e-4])
+    cmd = sweep_cmd(config, tmp_path / "storage", "--num-cpus", "1", "--num-env-runners", "1")
+    out = subprocess.run(cmd, cwd=ROOT, env=sweep_env(), capture_output=True, text=True, timeout=120, check=False)
+    assert out.returncode == 1, out.stderr[-2000:]
+    assert "each trial needs 2 CPUs" in out.stderr and "has 1" in out.stderr and "--num-cpus" in out.stderr
+    for flag, value in (("--num-cpus", "0"), ("--num-env-runners", "-1"), ("--max-failures", "-2")):
+        bad = subprocess.run([*cmd, flag, value], cwd=ROOT, capture_output=True, text=True, timeout=60, check=False)
+        assert bad.returncode == 2 and flag in bad.stderr and value in bad.stderr

@@ -21,6 +21,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
 
+import numpy as np
+
 Range = tuple[int, int]
 
 #: The three domains of every env, in the order the paper reports them.
@@ -40,10 +42,13 @@ ENTITY_TYPES: Mapping[str, tuple[str, ...]] = MappingProxyType(
 
 
 def _range(value: int | Range, *, what: str) -> Range:
-    lo, hi = (value, value) if isinstance(value, int) else tuple(value)
-    if not (isinstance(lo, int) and isinstance(hi, int)) or lo < 0 or hi < lo:
-        raise ValueError(f"{what} must be an int >= 0 or a range (lo, hi) with 0 <= lo <= hi, got {value!r}")
-    return (lo, hi)
+    def is_count(x: object) -> bool:
+        return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
+
+    pair = tuple(value) if isinstance(value, (tuple, list)) else (value, value)
+    if len(pair) != 2 or not all(map(is_count, pair)) or pair[0] < 0 or pair[1] < pair[0]:
+        raise ValueError(f"{what} must be an int >= 0 or a range (lo, hi) of ints with 0 <= lo <= hi, got {value!r}")
+    return (int(pair[0]), int(pair[1]))
 
 
 @dataclass(frozen=True)

@@ -65,6 +65,8 @@ def write_animation(frames: Sequence[np.ndarray], path: str | os.PathLike, *, fp
         raise ValueError(f"Animation path must end in .gif or .mp4, got {str(path)!r}")
     if not frames:
         raise ValueError("No frames to write")
+    if isinstance(fps, bool) or not isinstance(fps, int) or fps < 1:
+        raise ValueError(f"fps must be an int >= 1 (frames per second), got {fps!r}")
     with atomic_file(path, suffix=suffix) as tmp:
         if suffix == ".gif":
             from PIL import Image

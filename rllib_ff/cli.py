@@ -1,0 +1,32 @@
+"""Argument types shared by the command-line scripts (``scripts/*.py``).
+
+Each rejects bad input at parse time with argparse's usual "argument --x: ..." message, which
+names the flag and the allowed values, before Ray or any model starts.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable
+
+
+def int_at_least(minimum: int) -> Callable[[str], int]:
+    """An argparse ``type``: an int ``>= minimum``."""
+
+    def parse(value: str) -> int:
+        try:
+            n = int(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an int >= {minimum}, got {value!r}") from None
+        if n < minimum:
+            raise argparse.ArgumentTypeError(f"expected an int >= {minimum}, got {n}")
+        return n
+
+    parse.__name__ = f"int >= {minimum}"  # argparse names the type in some messages
+    return parse
+
+
+#: ``type=`` for counts that must be positive (steps, episodes, intervals, fps).
+positive_int = int_at_least(1)
+#: ``type=`` for seeds and counts that may be zero (env runners, retries).
+non_negative_int = int_at_least(0)

@@ -1,0 +1,88 @@
+"""Bad input to the env and the scripts gets a clear error naming the field, before any work.
+
+(The scripts' training-related refusals live in ``test_train.py`` and ``test_sweep.py``.)
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+from types import ModuleType
+
+import mpev2
+import numpy as np
+import pytest
+from mpev2.render import write_animation
+
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+
+
+def load_script(name: str) -> ModuleType:
+    spec = importlib.util.spec_from_file_location(f"_bad_input_{name}", SCRIPTS / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("count", [2.5, "3", True, (1, 2, 3), (2, 1), -1, None])
+def test_domain_with_a_non_integer_count_names_the_field(count: object) -> None:
+    dom = mpev2.Domain("bad", init={"agent": count, "target": 2})
+    with pytest.raises(ValueError, match=r"bad\.init\['agent'\] must be an int >= 0 or a range"):
+        mpev2.parallel_env("spread", dom)
+
+
+def test_domain_accepts_numpy_ints_and_lists() -> None:
+    dom = mpev2.Domain("ok", init={"agent": np.int64(2), "target": [1, 2]})
+    env = mpev2.parallel_env("spread", dom)
+    obs, _ = env.reset(seed=0)
+    assert len(obs) == 2
+
+
+@pytest.mark.parametrize("seed", [-1, 1.5, "0", True])
+def test_reset_with_a_bad_seed_says_what_is_allowed(seed: object) -> None:
+    env = mpev2.parallel_env("tag")
+    with pytest.raises(ValueError, match=r"reset\(seed=\.\.\.\) must be None or an int >= 0"):
+        env.reset(seed=seed)
+    env.reset(seed=np.int64(3))  # numpy ints are fine
+
+
+@pytest.mark.parametrize("fps", [0, -5, 2.5])
+def test_write_animation_refuses_bad_fps(tmp_path: Path, fps: object) -> None:
+    frames = [np.zeros((4, 4, 3), np.uint8)] * 2
+    with pytest.raises(ValueError, match="fps must be an int >= 1"):
+        write_animation(frames, tmp_path / "x.gif", fps=fps)
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize(("flag", "value"), [("--fps", "0"), ("--seed", "-1")])
+def test_render_script_refuses_bad_counts(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], flag: str, value: str
+) -> None:
+    render = load_script("render")
+    with pytest.raises(SystemExit) as info:
+        render.main(["--env", "spread", "--out", str(tmp_path / "x.gif"), flag, value])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert flag in err and value in err
+    assert not (tmp_path / "x.gif").exists()
+
+
+@pytest.mark.parametrize(("flag", "value"), [("--episodes", "0"), ("--steps", "0"), ("--seed", "-3")])
+def test_quickstart_refuses_bad_counts_before_training(
+    capsys: pytest.CaptureFixture[str], flag: str, value: str
+) -> None:
+    quickstart = load_script("quickstart")
+    with pytest.raises(SystemExit) as info:
+        quickstart.main([flag, value])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert flag in err and value in err
+
+
+@pytest.mark.parametrize(("flag", "value"), [("--episodes", "0"), ("--seed", "-1")])
+def test_evaluate_script_refuses_bad_counts(capsys: pytest.CaptureFixture[str], flag: str, value: str) -> None:
+    evaluate = load_script("evaluate")
+    with pytest.raises(SystemExit) as info:
+        evaluate.main(["--checkpoint", "nowhere", "--env", "spread", flag, value])
+    assert info.value.code == 2
+    assert flag in capsys.readouterr().err
