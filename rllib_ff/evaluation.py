@@ -82,29 +82,63 @@ def agent_module_path(checkpoint: str | os.PathLike) -> Path:
     return path
 
 
+#: What a checkpoint file that cannot be unpickled raises (truncated, random bytes, foreign classes).
+_UNREADABLE = (
+    OSError,
+    pickle.UnpicklingError,
+    EOFError,
+    ValueError,
+    KeyError,
+    IndexError,
+    TypeError,
+    AttributeError,
+    ImportError,
+)
+
+
 def load_agent_module(checkpoint: str | os.PathLike) -> RLModule:
-    """Restore only the agent RLModule of a checkpoint (for evaluation)."""
-    module = RLModule.from_checkpoint(agent_module_path(checkpoint))
+    """Restore only the agent RLModule of a checkpoint (for evaluation).
+
+    ``ValueError`` naming the checkpoint folder and the file when a piece is missing or unreadable.
+    """
+    path = agent_module_path(checkpoint)
+    for name in (Checkpointable.CLASS_AND_CTOR_ARGS_FILE_NAME, Checkpointable.METADATA_FILE_NAME):
+        if not (path / name).is_file():
+            raise ValueError(f"checkpoint {str(checkpoint)!r} is incomplete: {path / name} is missing")
+    try:
+        module = RLModule.from_checkpoint(path)
+    except (*_UNREADABLE, RuntimeError) as e:
+        files = ", ".join(sorted(p.name for p in path.iterdir() if p.is_file()))
+        raise ValueError(
+            f"checkpoint {str(checkpoint)!r}: the agent module in {path} cannot be read ({type(e).__name__}: {e}); "
+            f"its files: {files}"
+        ) from e
     module.eval()
     return module
 
 
-def checkpoint_config(checkpoint: str | os.PathLike) -> Mapping[str, Any] | None:
-    """The config (as a dict) an algorithm checkpoint was built with; None if unreadable."""
+def checkpoint_config(checkpoint: str | os.PathLike) -> Mapping[str, Any]:
+    """The config (as a dict) an algorithm checkpoint was built with.
+
+    ``ValueError`` naming the file when it is missing or unreadable: evaluation never guesses
+    (without the config, FlickerFusion's dropout and the trained env are unknown).
+    """
     path = Path(checkpoint) / Checkpointable.CLASS_AND_CTOR_ARGS_FILE_NAME
     try:
         with open(path, "rb") as f:
             config = pickle.load(f)["ctor_args_and_kwargs"][0][0]
-    except (OSError, pickle.UnpicklingError, EOFError, KeyError, IndexError, TypeError, AttributeError, ImportError):
-        return None
-    return config if isinstance(config, Mapping) else None
+    except FileNotFoundError as e:
+        raise ValueError(f"checkpoint {str(checkpoint)!r} is incomplete: {path} is missing") from e
+    except _UNREADABLE as e:
+        raise ValueError(f"checkpoint {str(checkpoint)!r}: {path} cannot be read ({type(e).__name__}: {e})") from e
+    if not isinstance(config, Mapping):
+        raise ValueError(f"checkpoint {str(checkpoint)!r}: {path} holds no algorithm config")
+    return config
 
 
-def checkpoint_env(checkpoint: str | os.PathLike) -> tuple[Any, dict[str, Any]] | None:
-    """``(env, env_config)`` of the config an algorithm checkpoint was built with; None if unreadable."""
+def checkpoint_env(checkpoint: str | os.PathLike) -> tuple[Any, dict[str, Any]]:
+    """``(env, env_config)`` of the config an algorithm checkpoint was built with."""
     config = checkpoint_config(checkpoint)
-    if config is None:
-        return None
     return config.get("env"), dict(config.get("env_config") or {})
 
 
@@ -115,7 +149,7 @@ def dropout_layout(checkpoint: str | os.PathLike, module: RLModule, env: str) ->
 
     from rllib_ff.contract import resolve_n_train
 
-    ff = (checkpoint_config(checkpoint) or {}).get("flicker_fusion_config") or {}
+    ff = checkpoint_config(checkpoint).get("flicker_fusion_config") or {}
     caps = list(module.model_config["type_caps"])
     if ff.get("n_train") is None:
         n_train = module.model_config.get("n_train") or resolve_n_train(
@@ -130,7 +164,7 @@ def flicker_fusion_transform(checkpoint: str | os.PathLike, module: RLModule, en
     """FlickerFusion's evaluation dropout if the checkpoint was trained with it, else None."""
     from rllib_ff.connectors import entity_dropout_obs_transform
 
-    ff = (checkpoint_config(checkpoint) or {}).get("flicker_fusion_config") or {}
+    ff = checkpoint_config(checkpoint).get("flicker_fusion_config") or {}
     if not ff.get("enabled"):
         return None
     caps, n_train = dropout_layout(checkpoint, module, env)
@@ -149,10 +183,7 @@ def evaluation_env_config(checkpoint: str | os.PathLike, env: str, domain: str) 
 
     mpev2.domains.check_env(env)
     config: dict[str, Any] = {"env": env, "domain": domain, "evaluation": True}
-    trained = checkpoint_env(checkpoint)
-    if trained is None:
-        return config
-    trained_env, trained_config = trained
+    trained_env, trained_config = checkpoint_env(checkpoint)
     if isinstance(trained_env, str) and trained_env.startswith(MPEV2_PREFIX):
         trained_name = trained_env[len(MPEV2_PREFIX) :]
     elif trained_env is mpev2.MPEv2Env:

@@ -30,7 +30,14 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import mpev2
 
 from rllib_ff.cli import non_negative_int, positive_int
-from rllib_ff.evaluation import EvalResult, agent_module_path, dropout_layout, evaluate, load_agent_module
+from rllib_ff.evaluation import (
+    EvalResult,
+    agent_module_path,
+    checkpoint_config,
+    dropout_layout,
+    evaluate,
+    load_agent_module,
+)
 from rllib_ff.experiment import atomic_write_text
 
 DROPOUT_CHOICES = ("auto", "none", "domain_aware", "uniform", "train")
@@ -104,16 +111,16 @@ def main(argv: list[str] | None = None) -> int:
         "checkpoint; train = the training-time draw (paper Algorithm 1), for analysis",
     )
     args = p.parse_args(argv)
-    try:
+    try:  # every piece evaluation needs, read before any episode runs
         agent_module_path(args.checkpoint)
-    except FileNotFoundError as e:
+        checkpoint_config(args.checkpoint)
+        transform = dropout_transform(args.checkpoint, args.env, args.dropout)
+        results = [
+            evaluate(args.checkpoint, args.env, d, episodes=args.episodes, seed=args.seed, obs_transform=transform)
+            for d in args.domains
+        ]
+    except (FileNotFoundError, ValueError) as e:
         p.error(f"--checkpoint: {e}")
-
-    transform = dropout_transform(args.checkpoint, args.env, args.dropout)
-    results = [
-        evaluate(args.checkpoint, args.env, d, episodes=args.episodes, seed=args.seed, obs_transform=transform)
-        for d in args.domains
-    ]
     dropout = "" if args.dropout == "auto" else f", dropout {args.dropout}"
     print(f"{args.env}: greedy team return over {args.episodes} episodes per domain (seed {args.seed}{dropout})")
     print(format_table(results))

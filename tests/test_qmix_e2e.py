@@ -20,6 +20,8 @@ import importlib.util
 import json
 import math
 import os
+import re
+import shutil
 import sys
 from pathlib import Path
 from typing import Any
@@ -322,6 +324,38 @@ def test_evaluate_refuses_another_env_or_domain(spread_run: dict[str, Any]) -> N
         rllib_ff.evaluate(spread_run["path"], "tag", "in_domain", episodes=1)
     with pytest.raises(ValueError, match=r"Unknown domain 'ood3'.*allowed"):
         rllib_ff.evaluate(spread_run["path"], SPREAD, "ood3", episodes=1)
+
+
+@pytest.mark.slow
+def test_evaluate_refuses_an_incomplete_or_unreadable_checkpoint(
+    spread_run: dict[str, Any], tmp_path: Path, evaluate_script: Any, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Without its config a checkpoint's env and FlickerFusion setting are unknown: refuse, naming the file."""
+    config_file = "class_and_ctor_args.pkl"
+    weights = Path("learner_group", "learner", "rl_module", AGENT_MODULE, "module_state.pkl")
+    cases = {
+        "config missing": (lambda c: (c / config_file).unlink(), rf"{config_file} is missing"),
+        "config garbage": (lambda c: (c / config_file).write_bytes(b"\x80garbage"), rf"{config_file} cannot be read"),
+        "weights truncated": (
+            lambda c: (c / weights).write_bytes((c / weights).read_bytes()[:100]),
+            r"the agent module in .*agent cannot be read",
+        ),
+        "weights random": (
+            lambda c: (c / weights).write_bytes(np.random.default_rng(0).bytes(4096)),
+            r"the agent module in .*agent cannot be read",
+        ),
+    }
+    for name, (damage, words) in cases.items():
+        ckpt = tmp_path / name.replace(" ", "_") / "checkpoint"
+        shutil.copytree(spread_run["path"], ckpt)
+        damage(ckpt)
+        with pytest.raises(ValueError, match=words):
+            rllib_ff.evaluate(ckpt, SPREAD, "in_domain", episodes=1)
+        with pytest.raises(SystemExit) as info:
+            evaluate_script.main(["--checkpoint", str(ckpt), "--env", SPREAD, "--episodes", "1"])
+        assert info.value.code == 2
+        err = capsys.readouterr().err
+        assert "--checkpoint" in err and re.search(words, err), (name, err[-500:])
 
 
 # ---------------------------------------------------------------------- scripts/evaluate.py
