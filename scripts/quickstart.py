@@ -27,7 +27,7 @@ import mpev2
 from rllib_ff.cli import non_negative_int, positive_int
 from rllib_ff.configs import METHODS
 from rllib_ff.evaluation import evaluate
-from rllib_ff.experiment import CHECKPOINT_DIR, atomic_write_text, build_config, init_ray, run
+from rllib_ff.experiment import CHECKPOINT_DIR, atomic_write_text, build_config, check_writable_dir, init_ray, run
 
 EVAL_SEED = 10_000
 #: Overrides for budgets of a few hundred thousand env steps (see the module docstring).
@@ -47,9 +47,13 @@ def main(argv: list[str] | None = None) -> int:
     for m in methods:
         if m not in METHODS:
             p.error(f"unknown method {m!r}; allowed: {list(METHODS)}")
+    out = Path(args.out)
+    try:
+        check_writable_dir(out)
+    except ValueError as e:
+        p.error(f"--out: {e}")
     import ray
 
-    out = Path(args.out)
     init_ray(num_cpus=2)
     start = time.time()
     results: dict[str, dict[str, dict]] = {}

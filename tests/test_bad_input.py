@@ -86,3 +86,14 @@ def test_evaluate_script_refuses_bad_counts(capsys: pytest.CaptureFixture[str], 
         evaluate.main(["--checkpoint", "nowhere", "--env", "spread", flag, value])
     assert info.value.code == 2
     assert flag in capsys.readouterr().err
+
+
+def test_quickstart_refuses_an_unwritable_out_before_training(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(SystemExit) as info:
+        load_script("quickstart").main(["--out", str(blocker / "q")])
+    assert info.value.code == 2
+    assert "--out" in capsys.readouterr().err

@@ -269,3 +269,44 @@ def test_env_ids_survive_ray_shutdown(ray_session) -> None:
     assert ray.is_initialized()
     ray.shutdown()
     base().validate()
+
+
+# ---------------------------------------------------------------------------- values RLlib would drop or accept
+@pytest.mark.parametrize(
+    ("setter", "field"),
+    [
+        (lambda c: c.training(lr=-1), "lr"),
+        (lambda c: c.training(hidden_dim=-1), "hidden_dim"),
+        (lambda c: c.training(train_batch_size=-1), "train_batch_size"),
+        (lambda c: c.debugging(seed=-1), "seed"),
+    ],
+)
+def test_minus_one_is_refused_not_replaced_by_the_default(setter: Any, field: str) -> None:
+    """RLlib's config copy drops values equal to its DEPRECATED_VALUE (-1): building must refuse them."""
+    cfg = setter(base())
+    assert cfg.get_state()[field] == -1, "the copy keeps the user's -1"
+    with pytest.raises(ValueError, match=rf"QMIXConfig\.{field}.*-1"):
+        cfg.build_algo()
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field", "words"),
+    [
+        ({"lr": float("nan")}, "lr", "positive number"),
+        ({"lr": float("inf")}, "lr", "positive number"),
+        ({"grad_clip": float("nan")}, "grad_clip", "positive number"),
+        ({"rmsprop_eps": -1e-5}, "rmsprop_eps", "positive number"),
+        ({"rmsprop_alpha": 1.5}, "rmsprop_alpha", "(0, 1]"),
+        ({"gamma": float("nan")}, "gamma", "[0, 1]"),
+        ({"double_q": "no"}, "double_q", "bool"),
+        ({"overlap_sampling": 1}, "overlap_sampling", "bool"),
+        ({"store_buffer_in_checkpoints": "yes"}, "store_buffer_in_checkpoints", "bool"),
+    ],
+)
+def test_nan_negative_and_wrong_types_name_the_field(kwargs: dict, field: str, words: str) -> None:
+    check_raises(base().training(**kwargs), f"QMIXConfig.{field}", words)
+
+
+def test_replay_smaller_than_a_batch_is_refused() -> None:
+    cfg = base().training(replay_buffer_config={"capacity": 4}, train_batch_size=8)
+    check_raises(cfg, "capacity']=4", "train_batch_size=8", "no update")

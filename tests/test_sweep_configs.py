@@ -259,7 +259,8 @@ BAD = {
     "empty choice": (_set("search_space", "lr", value={"choice": []}), "search_space.lr"),
     "loguniform lo <= 0": (_set("search_space", "lr", value={"loguniform": [0.0, 1e-3]}), "search_space.lr"),
     "uniform lo >= hi": (_set("search_space", "lr", value={"uniform": [1e-3, 1e-4]}), "search_space.lr"),
-    "uniform string bound": (_set("search_space", "lr", value={"uniform": ["1e-4", 1e-3]}), "search_space.lr"),
+    # (1e-4 itself is a number in these files: YAML 1.2 floats, rllib_ff.configs.YAMLLoader)
+    "uniform string bound": (_set("search_space", "lr", value={"uniform": ["tiny", 1e-3]}), "search_space.lr"),
     "randint float": (_set("search_space", "hidden_dim", value={"randint": [32, 64.5]}), "search_space.hidden_dim"),
     "search key not a field": (_set("search_space", "hiden_dim", value={"choice": [64]}), "search_space.hiden_dim"),
     "search key set by the method": (_set("search_space", "backbone", value={"choice": ["mlp"]}), "backbone"),
@@ -300,3 +301,13 @@ def test_fixed_flicker_fusion_only_for_ff_methods(tmp_path: Path) -> None:
 
 def test_budget_keys_are_the_defaults_keys() -> None:
     assert set(load("spread", "qmix_mlp").budget) == set(BUDGET_KEYS)
+
+
+def test_exponent_floats_in_a_file_are_numbers(tmp_path: Path) -> None:
+    """``lr: {uniform: [1e-4, 1e-3]}``: PyYAML alone reads ``1e-4`` as a string; our loader as a float."""
+    path = write_sweep(tmp_path, _set("search_space", "lr", value={"uniform": [1e-4, 1e-3]}))
+    assert "1.0e-04" in path.read_text() or "0.0001" in path.read_text()
+    path.write_text(path.read_text().replace("0.0001", "1e-4").replace("1.0e-04", "1e-4"))
+    assert "1e-4" in path.read_text()
+    cfg = load_sweep_config(path)
+    assert cfg.search_space["lr"] == {"uniform": [1e-4, 1e-3]}

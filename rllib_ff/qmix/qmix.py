@@ -23,10 +23,13 @@ Training knobs follow RLlib's DQN names where one exists: ``lr``, ``gamma``, ``d
 
 from __future__ import annotations
 
+import functools
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
+from ray._common.deprecation import DEPRECATED_VALUE
 from ray.rllib.algorithms.algorithm import Algorithm
 from ray.rllib.algorithms.algorithm_config import AlgorithmConfig, NotProvided
 from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
@@ -217,6 +220,18 @@ class QMIXConfig(AlgorithmConfig):
             )
         return pipeline
 
+    @override(AlgorithmConfig)
+    def get_state(self) -> dict[str, Any]:
+        # RLlib drops every value equal to its DEPRECATED_VALUE (-1), meant for its own retired
+        # keys, when it copies a config (build_algo, Algorithm.__init__): a user's lr=-1 would
+        # silently become the default. Keep such values, so that validate() refuses them.
+        state = super().get_state()
+        retired = _retired_keys()
+        for key, value in vars(self).items():
+            if key not in state and key not in retired and _is_deprecated_value(value):
+                state[key] = value
+        return state
+
     # ------------------------------------------------------------------ validation
     @override(AlgorithmConfig)
     def validate(self) -> None:
@@ -232,7 +247,7 @@ class QMIXConfig(AlgorithmConfig):
 
         def positive(field: str, value: Any = _UNSET, *, integer: bool = True) -> None:
             v = getattr(self, field) if value is _UNSET else value
-            ok = isinstance(v, int) and not isinstance(v, bool) if integer else isinstance(v, (int, float))
+            ok = isinstance(v, int) and not isinstance(v, bool) if integer else _is_number(v) and math.isfinite(v)
             if not ok or v <= 0:
                 kind = "a positive int" if integer else "a positive number"
                 raise ValueError(f"QMIXConfig.{field} must be {kind}, got {v!r}")
@@ -259,10 +274,18 @@ class QMIXConfig(AlgorithmConfig):
         if self.num_episodes_per_sample is not None:
             positive("num_episodes_per_sample")
         positive("lr", integer=False)
-        if not 0.0 <= self.gamma <= 1.0:
-            raise ValueError(f"QMIXConfig.gamma must be in [0, 1], got {self.gamma!r}")
+        if not _is_number(self.gamma) or not 0.0 <= self.gamma <= 1.0:
+            raise ValueError(f"QMIXConfig.gamma must be a number in [0, 1], got {self.gamma!r}")
         if self.grad_clip is not None:
             positive("grad_clip", integer=False)
+        positive("rmsprop_eps", integer=False)
+        if not _is_number(self.rmsprop_alpha) or not 0.0 < self.rmsprop_alpha <= 1.0:
+            raise ValueError(f"QMIXConfig.rmsprop_alpha must be a number in (0, 1], got {self.rmsprop_alpha!r}")
+        for field in ("double_q", "overlap_sampling", "store_buffer_in_checkpoints"):
+            if not isinstance(getattr(self, field), bool):
+                raise ValueError(f"QMIXConfig.{field} must be a bool (true/false), got {getattr(self, field)!r}")
+        if self.seed is not None and (isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0):
+            raise ValueError(f"QMIXConfig.seed (debugging(seed=...)) must be None or an int >= 0, got {self.seed!r}")
         if self.backbone == "attention" and self.hidden_dim % self.n_heads:
             raise ValueError(f"QMIXConfig.hidden_dim={self.hidden_dim} must be divisible by n_heads={self.n_heads}")
         capacity = (self.replay_buffer_config or {}).get("capacity")
@@ -270,6 +293,11 @@ class QMIXConfig(AlgorithmConfig):
         extra = set(self.replay_buffer_config) - {"capacity"}
         if extra:
             raise ValueError(f"QMIXConfig.replay_buffer_config: unknown key(s) {sorted(extra)}; allowed: ['capacity']")
+        if capacity < self.train_batch_size:  # the replay would never hold a batch: no update, ever
+            raise ValueError(
+                f"QMIXConfig.replay_buffer_config['capacity']={capacity} must be >= train_batch_size="
+                f"{self.train_batch_size} (episodes per update), or no update ever happens"
+            )
 
         def is_point(p: Any) -> bool:
             return isinstance(p, Sequence) and len(p) == 2 and all(isinstance(x, (int, float)) for x in p)
@@ -364,6 +392,20 @@ class QMIXConfig(AlgorithmConfig):
     def episodes_per_sample(self) -> int:
         """Episodes collected per runner per training step."""
         return self.num_episodes_per_sample or self.num_envs_per_env_runner
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _is_deprecated_value(v: Any) -> bool:
+    return _is_number(v) and v == DEPRECATED_VALUE
+
+
+@functools.cache
+def _retired_keys() -> frozenset[str]:
+    """RLlib's own retired config keys: those a default config holds as DEPRECATED_VALUE."""
+    return frozenset(k for k, v in vars(AlgorithmConfig()).items() if _is_deprecated_value(v))
 
 
 def make_env(env: Any, env_config: Mapping | None) -> Any:
