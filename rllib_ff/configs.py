@@ -72,13 +72,23 @@ def check_method(method: str) -> Mapping[str, Any]:
 
 
 class YAMLLoader(yaml.SafeLoader):
-    """PyYAML's safe loader, with YAML 1.2 floats: ``1e-3`` and ``5E4`` are numbers, not strings."""
+    """PyYAML's safe loader with YAML 1.2 numbers and booleans: ``1e-3`` and ``5E4`` are floats
+    (PyYAML alone reads them as strings), and only ``true`` / ``false`` are booleans (``no``,
+    ``yes``, ``on``, ``off`` stay strings, so ``double_q=no`` is refused rather than read as False)."""
+
+    yaml_implicit_resolvers = {
+        first: [(tag, regexp) for tag, regexp in resolvers if tag != "tag:yaml.org,2002:bool"]
+        for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()
+    }
 
 
 YAMLLoader.add_implicit_resolver(
     "tag:yaml.org,2002:float",
     re.compile(r"^[-+]?(?:\d+\.?\d*|\.\d+)[eE][-+]?\d+$"),
     list("-+0123456789."),
+)
+YAMLLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:bool", re.compile(r"^(?:true|True|TRUE|false|False|FALSE)$"), list("tTfF")
 )
 
 

@@ -63,7 +63,7 @@ def train() -> ModuleType:
 
 def refused(train: ModuleType, capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:
     with pytest.raises(SystemExit) as info:
-        train.main(argv)
+        train.main(["--steps", "1", *argv])  # should the refusal fail, it trains one iteration, not the default 3M
     assert info.value.code == 2
     return capsys.readouterr().err
 
@@ -84,6 +84,8 @@ def test_bad_counts_are_refused(
 def test_set_values_are_yaml_with_numbers() -> None:
     got = parse_set_items(["lr=1e-3", "grad_clip=5E1", "epsilon=[[0, 1.0], [1e4, 0.05]]", "mixer=qmix"])
     assert got == {"lr": 0.001, "grad_clip": 50.0, "epsilon": [[0, 1.0], [10000.0, 0.05]], "mixer": "qmix"}
+    # YAML 1.2 booleans: only true/false; "no" stays a string (and QMIXConfig then refuses it).
+    assert parse_set_items(["double_q=no", "a=false", "b=True"]) == {"double_q": "no", "a": False, "b": True}
     assert isinstance(got["lr"], float)
     for bad, words in (("lr", "key=value"), ("=3", "key=value"), ("lr=[1, 2", "lr")):
         with pytest.raises(ValueError, match=words):
@@ -118,6 +120,10 @@ def test_contradicting_set_fails_before_ray(train: ModuleType, capsys: pytest.Ca
     assert "backbone" in err and "qmix_mlp" in err
     err = refused(train, capsys, [*BASE, "--out", str(tmp_path / "o"), "--set", "nonsense"])
     assert "key=value" in err
+    for bad in ("lr=-1", "lr=nan", "double_q=no", "rmsprop_eps=-1"):  # -1: RLlib's copy would drop it silently
+        err = refused(train, capsys, [*BASE, "--out", str(tmp_path / "o"), "--set", bad])
+        assert f"QMIXConfig.{bad.split('=')[0]}" in err, err
+    assert not (tmp_path / "o").exists()
 
 
 def test_output_location_is_checked_before_ray(
@@ -161,7 +167,8 @@ def _train_cmd(out: Path, *extra: str) -> list[str]:
 
 
 @pytest.mark.slow
-def test_sigterm_then_resume_finishes_with_every_interval_once(tmp_path: Path) -> None:
+@pytest.mark.parametrize(("sig", "code"), [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_signal_then_resume_finishes_with_every_interval_once(tmp_path: Path, sig: signal.Signals, code: int) -> None:
     out = tmp_path / "run"
     steps, interval = 4000, 400  # Spread: 200 env steps per iteration with 2 envs
     args = ["--steps", str(steps), "--test-interval", str(interval), "--num-env-runners", "0"]
@@ -181,13 +188,13 @@ def test_sigterm_then_resume_finishes_with_every_interval_once(tmp_path: Path) -
             time.sleep(0.2)
         else:
             pytest.fail("no periodic checkpoint within 240 s")
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(sig)
         _, err = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 143, err
-    assert "SIGTERM" in err and "continue with:" in err and "--resume" in err
+    assert proc.returncode == code, err
+    assert sig.name in err and "continue with:" in err and "--resume" in err
     stopped = read_run_state(out)
     assert not stopped["finished"] and interval <= stopped["env_steps"] < steps
     # Another configuration is refused, naming what differs.

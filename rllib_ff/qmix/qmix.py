@@ -235,8 +235,9 @@ class QMIXConfig(AlgorithmConfig):
     # ------------------------------------------------------------------ validation
     @override(AlgorithmConfig)
     def validate(self) -> None:
-        super().validate()
+        # Ours first: RLlib's own checks misreport some bad values (lr=nan: "must be a list of tuples").
         self._validate_qmix()
+        super().validate()
 
     def _validate_qmix(self) -> None:
         def choice(field: str, allowed: Sequence[str]) -> None:
