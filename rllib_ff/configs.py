@@ -32,7 +32,8 @@ A trial's ``build_config(env, method, overrides=...)`` overrides are
 from __future__ import annotations
 
 import inspect
-from collections.abc import Mapping
+import re
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
@@ -82,9 +83,49 @@ def defaults_section(method: str) -> str:
     return method.removesuffix("_noda")
 
 
+class YAMLLoader(yaml.SafeLoader):
+    """PyYAML's safe loader with YAML 1.2 numbers and booleans: ``1e-3`` and ``5E4`` are floats
+    (PyYAML alone reads them as strings), and only ``true`` / ``false`` are booleans (``no``,
+    ``yes``, ``on``, ``off`` stay strings, so ``double_q=no`` is refused rather than read as False)."""
+
+    yaml_implicit_resolvers = {
+        first: [(tag, regexp) for tag, regexp in resolvers if tag != "tag:yaml.org,2002:bool"]
+        for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()
+    }
+
+
+YAMLLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:\d+\.?\d*|\.\d+)[eE][-+]?\d+$"),
+    list("-+0123456789."),
+)
+YAMLLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:bool", re.compile(r"^(?:true|True|TRUE|false|False|FALSE)$"), list("tTfF")
+)
+
+
+def parse_set_items(items: Sequence[str]) -> dict[str, Any]:
+    """``["lr=1e-3", "epsilon=[[0, 1.0], [1000, 0.05]]"]`` -> ``{"lr": 0.001, "epsilon": [...]}``.
+
+    Each value is YAML (with :class:`YAMLLoader`'s numbers); ``ValueError`` naming the item when
+    it is not ``key=value`` or its value is not YAML.
+    """
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"--set expects key=value, got {item!r}")
+        try:
+            out[key] = yaml.load(value, Loader=YAMLLoader)
+        except yaml.YAMLError as e:
+            raise ValueError(f"--set {key}: the value {value!r} is not valid YAML ({e})") from e
+    return out
+
+
 def load_yaml(path: Path) -> dict[str, Any]:
     with open(path) as f:
-        data = yaml.safe_load(f)
+        data = yaml.load(f, Loader=YAMLLoader)
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a mapping at the top level")
     return data

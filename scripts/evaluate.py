@@ -33,9 +33,11 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import mpev2
 
+from rllib_ff.cli import non_negative_int, positive_int
 from rllib_ff.evaluation import (
     EvalResult,
     agent_module_path,
+    checkpoint_config,
     dropout_layout,
     evaluate,
     load_agent_module,
@@ -73,16 +75,6 @@ def dropout_transform(checkpoint: str, env: str, dropout: str, domain: str = "in
     return mpev2_dropout_transform(caps, n_train, env, domain, dropout, explore=False)
 
 
-def positive_int(value: str) -> int:
-    try:
-        n = int(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive int, got {value!r}") from None
-    if n <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive int, got {value!r}")
-    return n
-
-
 def format_table(results: list[EvalResult]) -> str:
     rows = [HEADER] + [
         (
@@ -112,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         help=f"comma-separated, from {','.join(mpev2.DOMAINS)} (default: all)",
     )
     p.add_argument("--episodes", type=positive_int, default=15, help="episodes per domain")
-    p.add_argument("--seed", type=int, default=0, help="episode i of every domain is reset with seed + i")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="episode i of every domain is reset with seed + i")
     p.add_argument("--out", default=None, help="JSON file to write (optional)")
     p.add_argument(
         "--dropout",
@@ -124,22 +116,22 @@ def main(argv: list[str] | None = None) -> int:
         "Algorithm 1 text (a fresh count every step), for analysis",
     )
     args = p.parse_args(argv)
-    try:
+    try:  # every piece evaluation needs, read before any episode runs
         agent_module_path(args.checkpoint)
-    except FileNotFoundError as e:
+        checkpoint_config(args.checkpoint)
+        results = [
+            evaluate(
+                args.checkpoint,
+                args.env,
+                d,
+                episodes=args.episodes,
+                seed=args.seed,
+                obs_transform=dropout_transform(args.checkpoint, args.env, args.dropout, d),
+            )
+            for d in args.domains
+        ]
+    except (FileNotFoundError, ValueError) as e:
         p.error(f"--checkpoint: {e}")
-
-    results = [
-        evaluate(
-            args.checkpoint,
-            args.env,
-            d,
-            episodes=args.episodes,
-            seed=args.seed,
-            obs_transform=dropout_transform(args.checkpoint, args.env, args.dropout, d),
-        )
-        for d in args.domains
-    ]
     dropout = "" if args.dropout == "auto" else f", dropout {args.dropout}"
     print(f"{args.env}: greedy team return over {args.episodes} episodes per domain (seed {args.seed}{dropout})")
     print(format_table(results))

@@ -24,9 +24,10 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import mpev2
 
+from rllib_ff.cli import non_negative_int, positive_int
 from rllib_ff.configs import METHODS
 from rllib_ff.evaluation import evaluate
-from rllib_ff.experiment import CHECKPOINT_DIR, atomic_write_text, build_config, init_ray, run
+from rllib_ff.experiment import CHECKPOINT_DIR, atomic_write_text, build_config, check_writable_dir, init_ray, run
 
 EVAL_SEED = 10_000
 #: Overrides for budgets of a few hundred thousand env steps (see the module docstring).
@@ -37,18 +38,22 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="spread", choices=mpev2.ENVS)
     p.add_argument("--methods", default="qmix_mlp,ff_mlp", help=f"comma-separated, from {list(METHODS)}")
-    p.add_argument("--steps", type=int, default=150_000)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--episodes", type=int, default=15)
+    p.add_argument("--steps", type=positive_int, default=150_000)
+    p.add_argument("--seed", type=non_negative_int, default=0)
+    p.add_argument("--episodes", type=positive_int, default=15)
     p.add_argument("--out", default="runs/quickstart")
     args = p.parse_args(argv)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     for m in methods:
         if m not in METHODS:
             p.error(f"unknown method {m!r}; allowed: {list(METHODS)}")
+    out = Path(args.out)
+    try:
+        check_writable_dir(out)
+    except ValueError as e:
+        p.error(f"--out: {e}")
     import ray
 
-    out = Path(args.out)
     init_ray(num_cpus=2)
     start = time.time()
     results: dict[str, dict[str, dict]] = {}
