@@ -58,6 +58,8 @@ from ray.rllib.core.rl_module.multi_rl_module import MultiRLModule, MultiRLModul
 from ray.rllib.core.rl_module.rl_module import RLModule, RLModuleSpec
 from ray.rllib.utils.metrics import ENV_RUNNER_RESULTS, NUM_ENV_STEPS_SAMPLED, NUM_ENV_STEPS_SAMPLED_LIFETIME
 
+from rllib_ff.env_runner import FreshEpisodeEnvRunner
+
 #: The one module every agent id maps to.
 SHARED_MODULE_ID = "shared"
 #: Observation keys the agent network sees, in flattening order.
@@ -79,8 +81,8 @@ DEFAULT_MINIBATCH_SIZE = 512
 DEFAULT_NUM_EPOCHS = 4
 DEFAULT_LR = 3e-4
 DEFAULT_HIDDENS: tuple[int, ...] = (64, 64)
-#: Added to the run seed for evaluation envs, so evaluation episodes differ from the training
-#: envs' (RLlib seeds training sub-env ``i`` of runner ``w`` with ``seed + w + i``).
+#: Added to the run seed for evaluation envs. Training sub-envs get 63-bit seeds drawn per reset
+#: (:class:`rllib_ff.env_runner.FreshEpisodeEnvRunner`), never these small ones.
 EVAL_SEED_OFFSET = 10_000
 
 #: Env config keys set here (see ``mpev2.rllib_env``).
@@ -186,7 +188,7 @@ def map_to_shared(agent_id: Any, episode: Any = None, **kwargs: Any) -> str:
 def build_ppo_config(
     env: str = DEFAULT_ENV,
     domain: str | mpev2.Domain = DEFAULT_TRAIN_DOMAIN,
-    seed: int = DEFAULT_SEED,
+    seed: int | None = DEFAULT_SEED,
     num_envs_per_runner: int = DEFAULT_NUM_ENVS_PER_RUNNER,
     *,
     num_env_runners: int = DEFAULT_NUM_ENV_RUNNERS,
@@ -201,7 +203,10 @@ def build_ppo_config(
 
     Registers the ``"mpev2/<env>"`` ids (explicitly: importing :mod:`rllib_ff` does too, but a
     stale editable install can import it as a namespace package, skipping that). ``seed`` seeds RLlib
-    (torch, env runners' first resets) and the env config. ``num_env_runners=0`` samples in the
+    (torch) and every training episode: the runners are
+    :class:`rllib_ff.env_runner.FreshEpisodeEnvRunner`, so every sub-env reset draws a new
+    episode, the same sequence for the same ``seed`` (``None``: fresh OS entropy per runner).
+    ``num_env_runners=0`` samples in the
     driver process. ``flicker_fusion`` (``"domain_aware"`` | ``"uniform"``) puts FlickerFusion's
     :class:`rllib_ff.connectors.EntityDropout` in front of the flattening piece: the paper's
     "universal plug-in", with no parameters added.
@@ -213,8 +218,10 @@ def build_ppo_config(
         connector = functools.partial(make_ff_flatten_connector, env_name=env, mode=flicker_fusion, seed=seed)
     return (
         PPOConfig()
-        .environment(ENV_ID.format(env), env_config={_CFG_DOMAIN: domain, _CFG_SEED: seed})
+        .environment(ENV_ID.format(env), env_config={_CFG_DOMAIN: domain})
         .env_runners(
+            # Every sub-env reset of every runner starts a new episode, reproducible from the seed.
+            env_runner_cls=FreshEpisodeEnvRunner,
             num_env_runners=num_env_runners,
             num_envs_per_env_runner=num_envs_per_runner,
             env_to_module_connector=connector,

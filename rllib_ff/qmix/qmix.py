@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 from ray.rllib.algorithms.algorithm import Algorithm
 from ray.rllib.algorithms.algorithm_config import AlgorithmConfig, NotProvided
+from ray.rllib.core import COMPONENT_ENV_RUNNER
 from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
 from ray.rllib.core.rl_module.rl_module import RLModuleSpec
 from ray.rllib.env.env_context import EnvContext
@@ -47,6 +48,7 @@ from ray.rllib.utils.metrics import (
 )
 
 from rllib_ff.contract import EnvInfo, check_spaces, inspect_env, resolve_n_train
+from rllib_ff.env_runner import FreshEpisodeEnvRunner, sync_reset_seeds
 from rllib_ff.modules import MixerModule, QMIXAgentModule
 from rllib_ff.qmix.constants import (
     AGENT_MODULE,
@@ -92,6 +94,9 @@ class QMIXConfig(AlgorithmConfig):
     def __init__(self, algo_class: type | None = None) -> None:
         super().__init__(algo_class=algo_class or QMIX)
         # Runs: one remote runner sampling 8 envs; evaluation builds its own runner.
+        # RLlib's runner replays the same episodes at every sample(num_episodes=...): ours seeds
+        # every sub-env reset afresh from config.seed.
+        self.env_runner_cls = FreshEpisodeEnvRunner
         self.num_env_runners = 1
         self.num_envs_per_env_runner = 8
         self.num_episodes_per_sample = None  # None: num_envs_per_env_runner per runner
@@ -537,6 +542,9 @@ class QMIX(Algorithm):
     @override(Algorithm)
     def restore_from_path(self, path: Any, *args: Any, **kwargs: Any) -> None:
         super().restore_from_path(path, *args, **kwargs)
+        # RLlib checkpoints only the local runner: move every runner on to the restored reset
+        # generation, so that the restored run does not replay the saved run's episodes.
+        sync_reset_seeds(self)
         # RLlib's own sync after a restore does not wait and can be dropped while setup()'s sync
         # is in flight: push the restored weights to the runners and wait for it.
         self.env_runner_group.sync_weights(
@@ -564,6 +572,8 @@ class QMIX(Algorithm):
     @override(Algorithm)
     def set_state(self, state: dict[str, Any]) -> None:
         super().set_state(state)
+        if COMPONENT_ENV_RUNNER in state:
+            sync_reset_seeds(self)
         own = state.get(QMIX_STATE)
         if own:
             if "replay" in own:

@@ -1,0 +1,187 @@
+"""An RLlib env runner whose every sub-env reset starts a new episode, reproducible from the seed.
+
+RLlib 2.60's ``MultiAgentEnvRunner`` resets all its sub-envs at the start of every
+``sample(num_episodes=...)`` call (the call QMIX samples with) with the same config-derived
+seed, ``config.seed + worker_index`` (sub-env ``i`` gets that ``+ i``): a seeded run replays the
+same episodes at every call, two runners overlap (runner 1's sub-env 1 is runner 2's sub-env 0),
+and without a seed every forced reset passes ``None``. :class:`FreshEpisodeEnvRunner` replaces
+the seed of *every* sub-env reset, forced or automatic (the vector env's autoreset after an
+episode ends), by one drawn for exactly that reset::
+
+    numpy.random.SeedSequence(entropy, spawn_key=(role, worker_index, env_index, generation,
+                                                  origin, reset_index)) -> a 63-bit int
+
+- ``entropy``: ``config.seed`` (a non-negative int), or, unseeded, fresh OS entropy drawn once
+  per runner (so no two sub-envs or runners are clones);
+- ``role``: 0 on training runners, 1 on evaluation runners; ``worker_index``: 0 for the local
+  runner, 1.. for remote ones; ``env_index``: the sub-env's index in the runner's vector env;
+- ``reset_index``: how many times that sub-env has been reset so far (kept across
+  ``make_env()`` re-creations of the vector env);
+- ``generation`` / ``origin``: 0 / 0 in a fresh run; see "Restored algorithms".
+
+So the same ``config.seed`` gives every sub-env the same sequence of episodes, for any
+``num_env_runners`` and ``num_envs_per_env_runner``, whatever the policy does; every reset gets
+a new seed (distinct episodes for any env that draws its episode from ``reset(seed=...)``, the
+gymnasium contract). The seed given to ``reset`` by RLlib or the vector env is ignored.
+
+Restored algorithms
+-------------------
+RLlib checkpoints only the local env runner's state. That state carries
+``RESET_SEEDS_STATE = {generation, origin, reset_counts}``; setting it on a runner (restoring a
+checkpoint) starts generation ``saved + 1`` with every reset counter at 0.
+:func:`sync_reset_seeds` (called by ``QMIX`` after every restore) then gives every runner of the
+algorithm, local and remote, that generation and ``origin`` = the restored lifetime env-step
+count. Guaranteed: a restored run never replays the episodes of the run it was restored from
+(nor of that run's ancestors: generations only grow along a chain of restores), and restoring
+the same checkpoint twice gives the same episodes. Not guaranteed: the restored run is not the
+episode-by-episode continuation of the uninterrupted run; a remote runner that RLlib re-creates
+after a failure starts its counters again at 0 (it repeats its own first episodes). Other
+algorithms (e.g. RLlib's PPO) restore the local runner's generation by themselves; call
+:func:`sync_reset_seeds` after restoring them to move remote runners on too.
+
+Use it with ``config.env_runners(env_runner_cls=FreshEpisodeEnvRunner)`` (``QMIXConfig`` and the
+PPO baseline set it by default). It needs a multi-agent config, like RLlib's runner.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Collection
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from ray.rllib.env.multi_agent_env_runner import MultiAgentEnvRunner
+from ray.rllib.utils.annotations import override
+from ray.rllib.utils.metrics import ENV_RUNNER_RESULTS, NUM_ENV_STEPS_SAMPLED_LIFETIME
+
+#: Key of the reset-seed state in the runner's ``get_state()`` (and so in checkpoints).
+RESET_SEEDS_STATE = "reset_seeds"
+GENERATION = "generation"
+ORIGIN = "origin"
+RESET_COUNTS = "reset_counts"
+#: ``role`` entry of the spawn key.
+TRAINING_ROLE, EVALUATION_ROLE = 0, 1
+#: Reset seeds are non-negative ints below 2**SEED_BITS (fit an int64).
+SEED_BITS = 63
+
+
+def reset_seed(
+    *, entropy: int, role: int, worker_index: int, env_index: int, generation: int, origin: int, reset_index: int
+) -> int:
+    """The seed of one sub-env reset (see the module docstring)."""
+    seq = np.random.SeedSequence(entropy, spawn_key=(role, worker_index, env_index, generation, origin, reset_index))
+    return int(seq.generate_state(1, dtype=np.uint64)[0]) >> (64 - SEED_BITS)
+
+
+def root_entropy(seed: Any) -> int:
+    """``seed`` itself (a non-negative int), or fresh OS entropy when ``seed`` is None."""
+    if seed is None:
+        return int(np.random.SeedSequence().entropy)
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"config.seed must be a non-negative int or None, got {seed!r}")
+    return int(seed)
+
+
+class _SeedEveryReset(gym.Wrapper):
+    """Sub-env wrapper: every ``reset`` gets ``next_seed()`` instead of the seed it was given."""
+
+    def __init__(self, env: gym.Env, next_seed: Callable[[], int]) -> None:
+        super().__init__(env)
+        self._next_seed = next_seed
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[Any, Any]:
+        return self.env.reset(seed=self._next_seed(), options=options)
+
+
+class FreshEpisodeEnvRunner(MultiAgentEnvRunner):
+    """``MultiAgentEnvRunner`` that seeds every sub-env reset afresh (see the module docstring)."""
+
+    @override(MultiAgentEnvRunner)
+    def __init__(self, config: Any, **kwargs: Any) -> None:
+        # Set before the parent's __init__, which builds the envs (make_env).
+        self._reset_entropy = root_entropy(config.seed)
+        self._reset_role = EVALUATION_ROLE if config.in_evaluation else TRAINING_ROLE
+        self._reset_generation = 0
+        self._reset_origin = 0
+        self._reset_counts: list[int] = []
+        super().__init__(config=config, **kwargs)
+
+    @override(MultiAgentEnvRunner)
+    def make_env(self) -> None:
+        super().make_env()
+        if len(self._reset_counts) != self.num_envs:
+            self._reset_counts = [0] * self.num_envs
+        envs = self.env.envs
+        for i in range(len(envs)):
+            envs[i] = _SeedEveryReset(envs[i], functools.partial(self._next_reset_seed, i))
+
+    def _next_reset_seed(self, env_index: int) -> int:
+        seed = reset_seed(
+            entropy=self._reset_entropy,
+            role=self._reset_role,
+            worker_index=self.worker_index or 0,
+            env_index=env_index,
+            generation=self._reset_generation,
+            origin=self._reset_origin,
+            reset_index=self._reset_counts[env_index],
+        )
+        self._reset_counts[env_index] += 1
+        return seed
+
+    def start_reset_generation(self, *, generation: int, origin: int = 0) -> None:
+        """Draw the following resets from ``(generation, origin)``, every counter back at 0."""
+        self._reset_generation, self._reset_origin = int(generation), int(origin)
+        self._reset_counts = [0] * self.num_envs
+
+    @property
+    def reset_generation(self) -> int:
+        return self._reset_generation
+
+    @override(MultiAgentEnvRunner)
+    def get_state(
+        self,
+        components: str | Collection[str] | None = None,
+        *,
+        not_components: str | Collection[str] | None = None,
+        **kwargs: Any,
+    ) -> dict[str, Any]:
+        state = super().get_state(components, not_components=not_components, **kwargs)
+        if self._check_component(RESET_SEEDS_STATE, components, not_components):
+            state[RESET_SEEDS_STATE] = {
+                GENERATION: self._reset_generation,
+                ORIGIN: self._reset_origin,
+                RESET_COUNTS: list(self._reset_counts),
+            }
+        return state
+
+    @override(MultiAgentEnvRunner)
+    def set_state(self, state: dict[str, Any]) -> None:
+        super().set_state(state)
+        saved = state.get(RESET_SEEDS_STATE)
+        if saved is not None:
+            # A restored state: a new generation, so the saved run's episodes are not replayed.
+            self.start_reset_generation(generation=int(saved[GENERATION]) + 1, origin=int(saved[ORIGIN]))
+
+
+def sync_reset_seeds(algorithm: Any) -> None:
+    """After a restore: every runner of ``algorithm`` takes the local runner's reset generation.
+
+    ``origin`` becomes the restored lifetime env-step count, so restores of different
+    checkpoints of one run draw different episodes. A no-op without a local
+    :class:`FreshEpisodeEnvRunner`.
+    """
+    local = getattr(algorithm, "env_runner", None)
+    if not isinstance(local, FreshEpisodeEnvRunner):
+        return
+    generation = local.reset_generation
+    origin = int(algorithm.metrics.peek((ENV_RUNNER_RESULTS, NUM_ENV_STEPS_SAMPLED_LIFETIME), default=0))
+
+    def start(runner: Any) -> None:
+        if isinstance(runner, FreshEpisodeEnvRunner):
+            runner.start_reset_generation(generation=generation, origin=origin)
+
+    algorithm.env_runner_group.foreach_env_runner(start, local_env_runner=True)
+
+
+__all__ = ["RESET_SEEDS_STATE", "FreshEpisodeEnvRunner", "reset_seed", "root_entropy", "sync_reset_seeds"]

@@ -1,0 +1,310 @@
+"""Every training reset starts a new episode, and the same seed gives the same episodes.
+
+RLlib 2.60 force-resets every sub-env at each ``sample(num_episodes=...)`` with one fixed
+seed (and, unseeded, gives all sub-envs the same first seed): without
+``rllib_ff.env_runner.FreshEpisodeEnvRunner`` a seeded QMIX run replayed 8 episodes for the
+whole run. Each test trains a few iterations and records the initial observations of every
+episode an env runner starts (an ``on_episode_start`` callback writing one line per episode to
+a file per runner, so remote runners report too): all distinct, seeded and unseeded, and the
+same sequence per (runner, sub-env) for the same seed. Covered: QMIX on MPEv2 Spread (local
+runner; one remote runner with 8 envs, forced and automatic resets), QMIX on a small random-start
+env that follows the entity contract (not MPEv2), and the PPO baseline (two remote runners).
+
+The seed derivation itself, the restore rule and MPEv2Env's standalone seeding are fast tests.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import sys
+from collections import defaultdict
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # before ray starts its worker processes
+
+import mpev2
+import ray.cloudpickle
+import tree
+from mpev2 import Keys
+from mpev2.pettingzoo_env import TEAM_RETURN
+from mpev2.spaces import entity_observation_space
+from ray.rllib.algorithms.algorithm import Algorithm
+from ray.rllib.callbacks.callbacks import RLlibCallback
+from ray.rllib.env.multi_agent_env import MultiAgentEnv
+
+from rllib_ff import QMIXConfig
+from rllib_ff.baselines import ppo
+from rllib_ff.env_runner import (
+    RESET_SEEDS_STATE,
+    SEED_BITS,
+    FreshEpisodeEnvRunner,
+    reset_seed,
+    root_entropy,
+)
+
+# Remote env runners unpickle this module's callback and env by value (it is not importable there).
+ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+
+SEED = 3
+ITERATIONS = 3
+NUM_ENVS = 8
+#: 12 episodes from 8 sub-envs per sample: 8 after the forced resets, then automatic resets.
+EPISODES_PER_SAMPLE = 12
+#: Spread's episodes all last 100 steps: one sample is 2 rounds of 8 episodes.
+RESETS_PER_SAMPLE = 16
+STARTS_PER_ENV = ITERATIONS * RESETS_PER_SAMPLE // NUM_ENVS
+TINY_QMIX = {
+    "hidden_dim": 16,
+    "mixing_embed_dim": 8,
+    "hypernet_embed_dim": 16,
+    "train_batch_size": 4,
+    "replay_buffer_config": {"capacity": 100},
+}
+RECORD_SUFFIX = ".starts"
+
+
+# ---------------------------------------------------------------------- recording episode starts
+def obs_digest(obs: Any) -> str:
+    """Digest of a (nested) observation: equal digests = equal initial observations."""
+    parts = [np.ascontiguousarray(np.asarray(x, dtype=np.float64)).tobytes() for x in tree.flatten(obs)]
+    return hashlib.sha1(b"".join(parts)).hexdigest()
+
+
+def start_recorder(out_dir: Path) -> type[RLlibCallback]:
+    """A callback class appending ``env_index digest`` per started episode to a file per runner."""
+
+    class RecordEpisodeStarts(RLlibCallback):
+        def on_episode_start(self, *, episode: Any, env_runner: Any, env_index: int, **kwargs: Any) -> None:
+            first = {aid: sa.get_observations(0) for aid, sa in sorted(episode.agent_episodes.items())}
+            # One file per runner process: runners of a restored algorithm write new files.
+            with open(out_dir / f"{env_runner.worker_index or 0}-{os.getpid()}{RECORD_SUFFIX}", "a") as f:
+                f.write(f"{env_index} {obs_digest(first)}\n")
+
+    return RecordEpisodeStarts
+
+
+def read_starts(out_dir: Path, files: set[Path] | None = None) -> dict[tuple[int, int], list[str]]:
+    """``{(worker_index, env_index): [digest of each episode start, in order]}``."""
+    starts: dict[tuple[int, int], list[str]] = defaultdict(list)
+    for path in sorted(out_dir.glob(f"*{RECORD_SUFFIX}")):
+        if files is not None and path not in files:
+            continue
+        worker = int(path.name.split("-")[0])
+        for line in path.read_text().splitlines():
+            env_index, digest = line.split()
+            starts[(worker, int(env_index))].append(digest)
+    return dict(starts)
+
+
+def all_digests(starts: Mapping[tuple[int, int], list[str]]) -> list[str]:
+    return [d for seq in starts.values() for d in seq]
+
+
+def assert_same_prefix(a: Mapping[Any, list[str]], b: Mapping[Any, list[str]], n: int) -> None:
+    """The first ``n`` episodes of every sub-env agree (a sample still in flight at stop() may
+    have recorded a few more in one run than in the other)."""
+    assert set(a) == set(b)
+    for key in a:
+        assert len(a[key]) >= n and len(b[key]) >= n, (key, len(a[key]), len(b[key]))
+        assert a[key][:n] == b[key][:n], key
+
+
+def train_recording(config: Any, out_dir: Path, iterations: int = ITERATIONS) -> dict[tuple[int, int], list[str]]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    algo = config.callbacks(start_recorder(out_dir)).build_algo()
+    try:
+        for _ in range(iterations):
+            algo.train()
+    finally:
+        algo.stop()
+    return read_starts(out_dir)
+
+
+def assert_fresh_and_reproducible(make_config: Any, tmp_path: Path, *, starts_per_env: int) -> None:
+    """Seeded twice (same sequences, all distinct) and unseeded (all distinct, no clones)."""
+    a = train_recording(make_config(SEED), tmp_path / "a")
+    b = train_recording(make_config(SEED), tmp_path / "b")
+    unseeded = train_recording(make_config(None), tmp_path / "unseeded")
+    for starts in (a, unseeded):
+        digests = all_digests(starts)
+        assert min(map(len, starts.values())) >= starts_per_env
+        assert len(set(digests)) == len(digests), f"{len(set(digests))} distinct of {len(digests)} episodes"
+    assert_same_prefix(a, b, starts_per_env)
+    assert not set(all_digests(a)) & set(all_digests(unseeded))
+
+
+# ---------------------------------------------------------------------- a non-MPEv2 contract env
+class RandomStartEnv(MultiAgentEnv):
+    """Two agents and a target at random positions (from ``reset(seed=...)``), 5 steps long."""
+
+    AGENTS = ("a0", "a1")
+    TYPES = ("agent", "target")
+    entity_type_names = TYPES
+    n_train = {"agent": 2, "target": 1}
+    N_ACTIONS = 5
+    T_MAX = 5
+
+    def __init__(self, config: Mapping[str, Any] | None = None) -> None:
+        super().__init__()
+        space = entity_observation_space(3, len(self.TYPES) + 4, n_types=len(self.TYPES), n_actions=self.N_ACTIONS)
+        self.possible_agents = list(self.AGENTS)
+        self.agents: list[str] = []
+        self.observation_spaces = dict.fromkeys(self.AGENTS, space)
+        self.action_spaces = dict.fromkeys(self.AGENTS, gym.spaces.Discrete(self.N_ACTIONS))
+        self._pos = np.zeros((3, 2), np.float32)
+        self._t, self._return = 0, 0.0
+
+    def _obs(self) -> dict[str, dict[str, np.ndarray]]:
+        rows = np.zeros((3, len(self.TYPES) + 4), np.float32)
+        rows[:2, 0] = rows[2, 1] = 1.0
+        rows[:, 2:4] = self._pos
+        types, ones = np.array([0, 0, 1], np.int8), np.ones(3, np.int8)
+        out = {}
+        for k, aid in enumerate(self.AGENTS):
+            order = [k, 1 - k, 2]
+            out[aid] = {
+                Keys.ENTITIES: rows[order],
+                Keys.ENTITY_TYPE: types.copy(),
+                Keys.ENTITY_MASK: ones.copy(),
+                Keys.LAST_ACTION: np.zeros(self.N_ACTIONS, np.float32),
+                Keys.STATE: rows.copy(),
+                Keys.STATE_MASK: ones.copy(),
+            }
+        return out
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        super().reset(seed=seed, options=options)
+        self._pos = self.np_random.uniform(-1.0, 1.0, (3, 2)).astype(np.float32)
+        self._t, self._return = 0, 0.0
+        self.agents = list(self.AGENTS)
+        return self._obs(), {aid: {TEAM_RETURN: 0.0} for aid in self.AGENTS}
+
+    def step(self, action_dict: Mapping[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+        self._t += 1
+        reward = -float(np.linalg.norm(self._pos[:2] - self._pos[2], axis=1).sum())
+        self._return += reward
+        done = self._t >= self.T_MAX
+        if done:
+            self.agents = []
+        terms = {**dict.fromkeys(self.AGENTS, False), "__all__": False}
+        truncs = {**dict.fromkeys(self.AGENTS, done), "__all__": done}
+        infos = {aid: {TEAM_RETURN: self._return} for aid in self.AGENTS}
+        return self._obs(), dict.fromkeys(self.AGENTS, reward), terms, truncs, infos
+
+
+# ---------------------------------------------------------------------- fast: the seed rule
+def test_reset_seeds_differ_per_key_and_repeat_per_seed() -> None:
+    keys = [
+        dict(role=r, worker_index=w, env_index=i, generation=g, origin=o, reset_index=k)
+        for r in (0, 1)
+        for w in (0, 1, 2)
+        for i in (0, 1, 7)
+        for g in (0, 1)
+        for o in (0, 800)
+        for k in range(4)
+    ]
+    seeds = [reset_seed(entropy=SEED, **k) for k in keys]
+    assert len(set(seeds)) == len(seeds)
+    assert all(0 <= s < 2**SEED_BITS for s in seeds)
+    assert seeds == [reset_seed(entropy=SEED, **k) for k in keys]
+    assert seeds != [reset_seed(entropy=SEED + 1, **k) for k in keys]
+    assert root_entropy(SEED) == SEED and root_entropy(None) != root_entropy(None)
+    for bad in (-1, 1.5, True, "3"):
+        with pytest.raises(ValueError, match=r"config\.seed"):
+            root_entropy(bad)
+
+
+def test_mpev2_env_standalone_seed_is_its_first_reset() -> None:
+    env = mpev2.MPEv2Env({"env": "spread", "seed": SEED})
+    first, _ = env.reset()
+    second, _ = env.reset()
+    again, _ = mpev2.MPEv2Env({"env": "spread"}).reset(seed=SEED)
+    assert obs_digest(first) == obs_digest(again) != obs_digest(second)
+
+
+# ---------------------------------------------------------------------- slow: training runs
+def qmix_config(seed: int | None, *, num_env_runners: int, env: Any = "mpev2/spread", **env_runners: Any) -> Any:
+    return (
+        QMIXConfig()
+        .environment(env)
+        .env_runners(num_env_runners=num_env_runners, num_envs_per_env_runner=NUM_ENVS, **env_runners)
+        .training(num_episodes_per_sample=EPISODES_PER_SAMPLE, **TINY_QMIX)
+        .debugging(seed=seed)
+    )
+
+
+@pytest.mark.slow
+def test_qmix_local_runner_episodes_fresh_and_reproducible(ray_session: None, tmp_path: Path) -> None:
+    assert qmix_config(SEED, num_env_runners=0).env_runner_cls is FreshEpisodeEnvRunner
+    assert_fresh_and_reproducible(
+        lambda seed: qmix_config(seed, num_env_runners=0), tmp_path, starts_per_env=STARTS_PER_ENV
+    )
+
+
+@pytest.mark.slow
+def test_qmix_remote_runner_episodes_fresh_and_reproducible(ray_session: None, tmp_path: Path) -> None:
+    assert_fresh_and_reproducible(
+        lambda seed: qmix_config(seed, num_env_runners=1), tmp_path, starts_per_env=STARTS_PER_ENV
+    )
+
+
+@pytest.mark.slow
+def test_qmix_custom_env_episodes_fresh_and_reproducible(ray_session: None, tmp_path: Path) -> None:
+    assert_fresh_and_reproducible(
+        lambda seed: qmix_config(seed, num_env_runners=0, env=RandomStartEnv),
+        tmp_path,
+        starts_per_env=STARTS_PER_ENV,
+    )
+
+
+@pytest.mark.slow
+def test_ppo_baseline_sub_envs_fresh_and_reproducible(ray_session: None, tmp_path: Path) -> None:
+    def make(seed: int | None) -> Any:
+        config = ppo.build_ppo_config(
+            "spread", seed=seed, num_envs_per_runner=2, train_batch_size=800, minibatch_size=200, num_epochs=1
+        )
+        # Two remote runners: RLlib's seeds (seed + worker + sub-env) would overlap between them.
+        return config.env_runners(num_env_runners=2)
+
+    assert make(SEED).env_runner_cls is FreshEpisodeEnvRunner
+    # 800 steps per iteration over 4 sub-envs: 2 episodes (100 steps) each per iteration.
+    assert_fresh_and_reproducible(make, tmp_path, starts_per_env=ITERATIONS * 2)
+
+
+@pytest.mark.slow
+def test_restored_qmix_does_not_replay_the_original_episodes(ray_session: None, tmp_path: Path) -> None:
+    out, checkpoint = tmp_path / "starts", tmp_path / "checkpoint"
+    out.mkdir()
+    algo = qmix_config(SEED, num_env_runners=1).callbacks(start_recorder(out)).build_algo()
+    try:
+        algo.train()
+        algo.save_to_path(str(checkpoint))
+        algo.train()
+    finally:
+        algo.stop()
+    seen = set(out.glob(f"*{RECORD_SUFFIX}"))
+    original = read_starts(out)
+
+    def restored_run() -> dict[tuple[int, int], list[str]]:
+        restored = Algorithm.from_checkpoint(str(checkpoint))
+        try:
+            assert restored.env_runner.get_state()[RESET_SEEDS_STATE]["generation"] == 1
+            restored.train()
+        finally:
+            restored.stop()
+        new = set(out.glob(f"*{RECORD_SUFFIX}")) - seen
+        seen.update(new)
+        return read_starts(out, new)
+
+    first, second = restored_run(), restored_run()
+    assert len(first) == NUM_ENVS  # the restored remote runner's 8 sub-envs recorded
+    assert_same_prefix(first, second, RESETS_PER_SAMPLE // NUM_ENVS)  # same checkpoint, same episodes
+    assert not set(all_digests(first)) & set(all_digests(original))
+    assert len(set(all_digests(first))) == len(all_digests(first))
