@@ -5,10 +5,9 @@
 - ``env``: one of ``mpev2.ENVS``; ``domain``: one of ``mpev2.DOMAINS`` (default ``"in_domain"``)
   or a :class:`mpev2.Domain`;
 - ``evaluation`` (bool), ``max_entities``, ``render_mode``: as in :func:`mpev2.parallel_env`;
-- ``seed``: base seed. The first ``reset()`` without a seed uses
-  ``seed + 1000 * worker_index + vector_index``. RLlib's new-stack env runners give every
-  sub-env of one runner ``vector_index`` 0, so with several envs per runner also set
-  ``config.debugging(seed=...)``: RLlib then seeds each sub-env itself.
+- ``seed``: for standalone use, the seed of the first ``reset()`` called without one (later
+  resets without a seed continue the env's generator). Under RLlib, seed the run instead
+  (``config.debugging(seed=...)``): ``rllib_ff``'s env runners pass a new seed to every reset.
 
 Semantics are those of the PettingZoo env (agents enter mid-episode, leaving agents are
 ``terminated``), plus RLlib's ``"__all__"`` keys: ``truncateds["__all__"]`` at ``t_max``,
@@ -51,8 +50,6 @@ class MPEv2Env(MultiAgentEnv):
             raise ValueError(f"MPEv2Env config: 'seed' must be an int or None, got {seed!r}")
         name, domain = cfg.pop("env"), cfg.pop("domain", "in_domain")
         self.par_env = MPEv2ParallelEnv(name, domain, **cfg)
-        if seed is not None and isinstance(config, EnvContext):
-            seed += 1000 * (config.worker_index or 0) + (config.vector_index or 0)
         self._first_seed = seed
         self.possible_agents = list(self.par_env.possible_agents)
         self.agents = []
