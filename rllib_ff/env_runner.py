@@ -34,8 +34,10 @@ algorithm, local and remote, that generation and ``origin`` = the restored lifet
 count. Guaranteed: a restored run never replays the episodes of the run it was restored from
 (nor of that run's ancestors: generations only grow along a chain of restores), and restoring
 the same checkpoint twice gives the same episodes. Not guaranteed: the restored run is not the
-episode-by-episode continuation of the uninterrupted run; a remote runner that RLlib re-creates
-after a failure starts its counters again at 0 (it repeats its own first episodes). Other
+episode-by-episode continuation of the uninterrupted run. A remote runner that RLlib re-creates
+after a failure receives the local runner's state, so it starts generation ``local + 1`` and
+does not repeat its own earlier episodes (a second re-creation within one generation would
+repeat the first one's, as would a restore sharing that generation and origin). Other
 algorithms (e.g. RLlib's PPO) restore the local runner's generation by themselves; call
 :func:`sync_reset_seeds` after restoring them to move remote runners on too.
 

@@ -4,6 +4,8 @@
 # every final checkpoint is evaluated greedily on in_domain/OOD1/OOD2 (15 episodes, reset seeds
 # 50000.., disjoint from training seeds 0-2 and their evaluation seeds 10000..).
 #   bash scripts/ff_evidence.sh [OUT_DIR]      (about 1 h on 2 CPUs; runs one training at a time)
+# The short-budget schedule below was chosen, and this run's first results measured, before the
+# fix of distinct training episodes (every run then trained on 8 replayed episodes).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-runs/ff_evidence}

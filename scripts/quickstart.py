@@ -29,7 +29,9 @@ from rllib_ff.evaluation import evaluate
 from rllib_ff.experiment import CHECKPOINT_DIR, atomic_write_text, build_config, init_ray, run
 
 EVAL_SEED = 10_000
-#: Overrides for budgets of a few hundred thousand env steps (see the module docstring).
+#: Overrides for budgets of a few hundred thousand env steps (see the module docstring). Chosen
+#: on runs measured before the fix of distinct training episodes (those trained on 8 replayed
+#: episodes); not re-tuned since.
 SHORT_BUDGET = {"num_updates_per_iteration": 8, "target_network_update_freq": 16, "lr": 5e-4}
 
 
