@@ -219,6 +219,10 @@ def test_reset_seeds_differ_per_key_and_repeat_per_seed() -> None:
     for bad in (-1, 1.5, True, "3"):
         with pytest.raises(ValueError, match=r"config\.seed"):
             root_entropy(bad)
+    with pytest.raises(ValueError, match=r"config\.seed"):
+        QMIXConfig().environment(RandomStartEnv).debugging(seed=-1).validate()
+    with pytest.raises(ValueError, match=r"config\.seed"):
+        ppo.build_ppo_config("spread", seed=-1)
 
 
 def test_mpev2_env_standalone_seed_is_its_first_reset() -> None:

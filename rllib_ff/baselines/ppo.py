@@ -58,7 +58,7 @@ from ray.rllib.core.rl_module.multi_rl_module import MultiRLModule, MultiRLModul
 from ray.rllib.core.rl_module.rl_module import RLModule, RLModuleSpec
 from ray.rllib.utils.metrics import ENV_RUNNER_RESULTS, NUM_ENV_STEPS_SAMPLED, NUM_ENV_STEPS_SAMPLED_LIFETIME
 
-from rllib_ff.env_runner import FreshEpisodeEnvRunner
+from rllib_ff.env_runner import FreshEpisodeEnvRunner, root_entropy
 
 #: The one module every agent id maps to.
 SHARED_MODULE_ID = "shared"
@@ -212,6 +212,7 @@ def build_ppo_config(
     "universal plug-in", with no parameters added.
     """
     check_env(env)
+    root_entropy(seed)  # raises ValueError unless a non-negative int or None
     mpev2.register_rllib_envs()
     connector = make_flatten_connector
     if flicker_fusion is not None:

@@ -48,7 +48,7 @@ from ray.rllib.utils.metrics import (
 )
 
 from rllib_ff.contract import EnvInfo, check_spaces, inspect_env, resolve_n_train
-from rllib_ff.env_runner import FreshEpisodeEnvRunner, sync_reset_seeds
+from rllib_ff.env_runner import FreshEpisodeEnvRunner, root_entropy, sync_reset_seeds
 from rllib_ff.modules import MixerModule, QMIXAgentModule
 from rllib_ff.qmix.constants import (
     AGENT_MODULE,
@@ -243,6 +243,7 @@ class QMIXConfig(AlgorithmConfig):
                 raise ValueError(f"QMIXConfig.{field} must be {kind}, got {v!r}")
 
         choice("backbone", BACKBONES)
+        root_entropy(self.seed)  # the env runner seeds every reset from it: fail here, not there
         ff = self.flicker_fusion_config
         unknown_ff = set(ff) - {"enabled", "mode", "n_train"}
         if unknown_ff:
