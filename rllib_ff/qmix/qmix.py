@@ -403,7 +403,7 @@ class QMIXConfig(AlgorithmConfig):
             root_entropy(self.seed)
         except ValueError:
             raise ValueError(
-                f"QMIXConfig.seed (debugging(seed=...)) must be None or an int >= 0, got {self.seed!r}"
+                f"QMIXConfig.seed: config.seed (debugging(seed=...)) must be None or an int >= 0, got {self.seed!r}"
             ) from None
         if self.backbone == "attention" and self.attn_embed_dim % self.n_heads:
             raise ValueError(
