@@ -2,13 +2,16 @@
 
     python scripts/quickstart.py [--methods qmix_mlp,ff_mlp] [--steps 150000] [--seed 0] [--out runs/quickstart]
 
-Trains each method in ``--methods`` on MPEv2 Spread in-domain for ``--steps`` env steps with
-the settings of a short budget (epsilon annealed over the first half, 8 updates per 8 sampled
-episodes, target copies every 16 episodes, lr 5e-4; the paper's values are tuned for 3M steps),
-evaluates every final checkpoint greedily on
-in-domain, OOD1 and OOD2 (15 episodes, evaluation seeds distinct from training), prints a
+Trains each method in ``--methods`` on MPEv2 Spread in-domain for ``--steps`` env steps with the
+project's defaults (``tune_configs/defaults/``: the reference code's values for a 3M-step run,
+8 updates per sampled batch, reward standardization), evaluates every final checkpoint greedily
+on in-domain, OOD1 and OOD2 (15 episodes, evaluation seeds distinct from training), prints a
 table of team returns (mean +- std), writes ``results.json`` and a GIF of the last method's
 team (FlickerFusion by default) on OOD2.
+
+The default 150k steps is 5% of that budget, with exploration still high at the end (epsilon is
+annealed over 500k steps on Spread): a check that everything runs, not the comparison. The
+printed note says so and where the evidence run's results are (``results/evidence/``).
 """
 
 from __future__ import annotations
@@ -25,15 +28,13 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import mpev2
 
 from rllib_ff.cli import non_negative_int, positive_int
-from rllib_ff.configs import METHODS
+from rllib_ff.configs import METHODS, load_defaults
 from rllib_ff.evaluation import evaluate
 from rllib_ff.experiment import CHECKPOINT_DIR, atomic_write_text, build_config, check_writable_dir, init_ray, run
 
 EVAL_SEED = 10_000
-#: Overrides for budgets of a few hundred thousand env steps (see the module docstring). Chosen
-#: on runs measured before the fix of distinct training episodes (those trained on 8 replayed
-#: episodes); not re-tuned since.
-SHORT_BUDGET = {"num_updates_per_iteration": 8, "target_network_update_freq": 16, "lr": 5e-4}
+#: Where the evidence run (plans/evidence.yaml: 1M steps, 3 seeds) keeps its committed results.
+EVIDENCE_DIR = "results/evidence"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -59,16 +60,12 @@ def main(argv: list[str] | None = None) -> int:
     init_ray(num_cpus=2)
     start = time.time()
     results: dict[str, dict[str, dict]] = {}
+    final_epsilon: dict[str, float] = {}
     try:
         for method in methods:
-            anneal = max(args.steps // 2, 1)
-            config = build_config(
-                args.env,
-                method,
-                seed=args.seed,
-                overrides={**SHORT_BUDGET, "epsilon": [[0, 1.0], [anneal, 0.05]]},
-            )
-            algo, _ = run(config, total_env_steps=args.steps, test_interval=args.steps, out_dir=out / method)
+            config = build_config(args.env, method, seed=args.seed)
+            algo, rows = run(config, total_env_steps=args.steps, test_interval=args.steps, out_dir=out / method)
+            final_epsilon[method] = rows[-1]["epsilon"]
             algo.stop()
             ckpt = out / method / CHECKPOINT_DIR
             results[method] = {
@@ -83,10 +80,23 @@ def main(argv: list[str] | None = None) -> int:
             f"{per[d]['team_return_mean']:>13.2f} +- {per[d]['team_return_std']:<6.2f}" for d in mpev2.DOMAINS
         )
         print(f"{method:<16}{cells}")
+    print(budget_note(args.env, args.steps, final_epsilon))
     atomic_write_text(out / "results.json", json.dumps(results, indent=2))
     gif = render_team(out / methods[-1] / CHECKPOINT_DIR, args.env, out / f"{args.env}_{methods[-1]}_ood2.gif")
     print(f"\nwrote {out / 'results.json'} and {gif} in {time.time() - start:.0f} s")
     return 0
+
+
+def budget_note(env: str, steps: int, final_epsilon: dict[str, float]) -> str:
+    """What the table can and cannot show at this budget, and where the evidence is."""
+    full = load_defaults(env)["budget"]["total_env_steps"]
+    eps = ", ".join(f"{m} {e:.2f}" for m, e in final_epsilon.items())
+    return (
+        f"\nNote: {steps} env steps is {100 * steps / full:.0f}% of the {full}-step budget the defaults are "
+        f"tuned for, and exploration is still high at the end (epsilon: {eps}). This checks that training and "
+        "zero-shot OOD evaluation run; it is too small to show FlickerFusion's effect. For that see "
+        f"{EVIDENCE_DIR}/ (plans/evidence.yaml: Spread and Tag, 1M env steps, 3 seeds per method)."
+    )
 
 
 def render_team(checkpoint: Path, env: str, path: Path) -> Path:

@@ -22,6 +22,7 @@ def test_quickstart_tiny_budget(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "in_domain" in printed and "ood1" in printed and "ood2" in printed
     assert "qmix_mlp" in printed and "ff_mlp" in printed
+    assert "too small to show FlickerFusion's effect" in printed and "results/evidence/" in printed
     results = json.loads((out / "results.json").read_text())
     for method in ("qmix_mlp", "ff_mlp"):
         assert set(results[method]) == {"in_domain", "ood1", "ood2"}
