@@ -401,7 +401,7 @@ def test_own_query_attention_equals_multihead_attention():
 
 
 def test_attention_relative_features_feed_rows_relative_to_self() -> None:
-    """Tokens see each row plus its last k columns minus the own row's (masked rows stay zero)."""
+    """Tokens see each row plus its last k columns minus the own row's; masked rows get none."""
     from rllib_ff.modules.agent import _AttentionEncoder
 
     torch.manual_seed(0)
@@ -414,9 +414,70 @@ def test_attention_relative_features_feed_rows_relative_to_self() -> None:
     enc(ent, mask, torch.zeros(3, 5))
     rows = ent * mask.unsqueeze(-1)
     expected = torch.cat([rows, (rows[..., 2:] - rows[:, :1, 2:]) * mask.unsqueeze(-1)], dim=-1)
-    torch.testing.assert_close(seen["x"], expected)
+    # Only the attended rows are tokenised (ignored ones would get softmax weight 0).
+    torch.testing.assert_close(seen["x"], expected[mask])
     small = build_agent("attention", relative_features=4)
     big = build_agent("attention", max_entities=10, relative_features=4)
     assert sum(p.numel() for p in small.parameters()) == sum(p.numel() for p in big.parameters())
     with pytest.raises(ValueError, match="relative_features"):
         build_agent("attention", relative_features=99)
+
+
+def test_attention_sparse_tokens_match_dense_reference() -> None:
+    """Tokenising only the attended rows gives the output and gradients of tokenising all rows."""
+    from rllib_ff.modules.agent import _AttentionEncoder
+
+    torch.manual_seed(0)
+    enc = _AttentionEncoder(6, 5, 16, 4, relative=4)
+    ent = torch.randn(2, 3, 14, 6)
+    mask = torch.rand(2, 3, 14) > 0.5
+    mask[0, 0, 0] = False  # a padding row: the own row still counts
+    last = torch.randn(2, 3, 5)
+
+    def dense(ent: torch.Tensor, mask: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
+        rows = ent * mask.unsqueeze(-1)
+        rows = torch.cat([rows, (rows[..., 2:] - rows[..., :1, 2:]) * mask.unsqueeze(-1)], dim=-1)
+        tokens = enc.token(rows).reshape(-1, 14, 16)
+        ignore = ~mask.reshape(-1, 14)
+        ignore[:, 0] = False
+        att = enc._own_query_attention(tokens[:, 0], tokens, ignore)
+        x = torch.cat([att, tokens[:, 0], last.reshape(-1, 5)], dim=-1)
+        return torch.relu(enc.fc(x)).reshape(2, 3, -1)
+
+    outs, grads = [], []
+    for fn in (enc, dense):
+        enc.zero_grad()
+        out = fn(ent, mask, last)
+        (out * torch.linspace(-1, 1, out.numel()).reshape(out.shape)).sum().backward()
+        outs.append(out.detach())
+        grads.append({k: p.grad.clone() for k, p in enc.named_parameters()})
+    torch.testing.assert_close(outs[0], outs[1], rtol=1e-5, atol=1e-6)
+    for k in grads[0]:
+        torch.testing.assert_close(grads[0][k], grads[1][k], rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("activation", ["abs", "softmax"])
+def test_qmixer_on_the_first_slots_equals_padded(activation: str) -> None:
+    """Mixing the first n < N slots gives q_tot and gradients of all N with the rest absent."""
+    from rllib_ff.modules import QMixer
+
+    torch.manual_seed(0)
+    mixer = QMixer(7, 12, embed_dim=4, hypernet_embed=8, activation=activation)
+    q = torch.randn(2, 5, 3, requires_grad=True)
+    state = torch.randn(2, 5, 12)
+    mask = torch.rand(2, 5, 3) > 0.3
+    pad = torch.zeros(2, 5, 4)
+    results = []
+    for q_in, m_in in ((q, mask), (torch.cat([q, pad], -1), torch.cat([mask, pad.bool()], -1))):
+        mixer.zero_grad()
+        q.grad = None
+        out = mixer(q_in, state, m_in)
+        out.sum().backward()
+        results.append((out.detach(), q.grad.clone(), {k: p.grad.clone() for k, p in mixer.named_parameters()}))
+    (o1, g1, p1), (o2, g2, p2) = results
+    torch.testing.assert_close(o1, o2, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(g1, g2, rtol=1e-6, atol=1e-6)
+    for k in p1:
+        torch.testing.assert_close(p1[k], p2[k], rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="agents"):
+        mixer(torch.randn(2, 5, 8), state)

@@ -192,7 +192,8 @@ def fake_q(dims: dict[str, Any], batch: dict[str, np.ndarray], seed: int) -> tup
 
 def patch_agent_q(monkeypatch, learner, q_live: np.ndarray, q_target: np.ndarray) -> None:
     def _agent_q(b: dict[str, torch.Tensor], *, target: bool) -> torch.Tensor:
-        return torch.from_numpy(q_target if target else q_live)
+        # The learner works on the batch's used slots only (b's agent axis).
+        return torch.from_numpy(q_target if target else q_live)[:, :, : b[C.PRESENT].shape[2]]
 
     monkeypatch.setattr(learner, "_agent_q", _agent_q)
 
@@ -483,3 +484,47 @@ def test_entering_agent_starts_from_fresh_state(dims, backbone: str, target: boo
     assert not torch.allclose(carried, fresh, atol=1e-4), "sanity: without a reset the state would carry over"
     # An agent present from t=0 is unrolled without resets.
     torch.testing.assert_close(q[:, :, 0], from_start, rtol=1e-5, atol=1e-6)
+
+
+# ---------------------------------------------------------------------------- (g) packed unroll
+def loss_and_grads(learner, batch: dict[str, np.ndarray]) -> tuple[float, dict[Any, torch.Tensor]]:
+    """TD loss and raw gradients of one update on ``batch``; the parameters are left as they were."""
+    spy = GradSpy(learner)
+    out = loss_only(learner, batch)
+    return out[TD_LOSS], spy.raw
+
+
+@pytest.mark.parametrize("backbone", ["mlp", "attention"])
+def test_packed_unroll_matches_stepwise_reference(dims, monkeypatch, backbone: str) -> None:
+    """The packed unroll (present steps only) gives the loss and gradients of the slow reference
+    (every slot unrolled over all steps with resets) on a batch with entering, leaving and
+    absent agents and padded steps."""
+    learner = make_learner(backbone=backbone, hidden_dim=16, n_heads=4)
+    long = make_episode(dims, presence(dims, 6, {0: (0, 6), 1: (2, 6), 2: (0, 3), 3: (5, 6)}), seed=11)
+    short = make_episode(dims, presence(dims, 3, {0: (0, 3), 4: (1, 3), 2: (0, 0)}), terminated=True, seed=12)
+    batch = stack_episodes([long, short, long])
+    loss, grads = loss_and_grads(learner, batch)
+    monkeypatch.setattr(learner, "_agent_q", learner._agent_q_reference)
+    ref_loss, ref_grads = loss_and_grads(learner, batch)
+    assert loss == pytest.approx(ref_loss, rel=1e-5, abs=1e-5)
+    assert grads.keys() == ref_grads.keys()
+    for k in grads:
+        torch.testing.assert_close(grads[k], ref_grads[k], rtol=1e-5, atol=1e-5)
+
+
+def test_slot_with_two_spans_uses_the_reference(dims, monkeypatch) -> None:
+    """A slot absent between two spans is re-initialised at each entry: the packed path declines."""
+    learner = make_learner()
+    present = presence(dims, T, {0: (0, T)})
+    present[[0, 3, 4], 1] = True  # slot 1: t=0, then again from t=3
+    batch = stack_episodes([make_episode(dims, present, seed=13)])
+    calls = []
+    reference = learner._agent_q_reference
+
+    def spy(b: dict[str, torch.Tensor], *, target: bool) -> torch.Tensor:
+        calls.append(target)
+        return reference(b, target=target)
+
+    monkeypatch.setattr(learner, "_agent_q_reference", spy)
+    loss_only(learner, batch)
+    assert sorted(calls) == [False, True]

@@ -27,7 +27,8 @@ Networks
 - ``mlp``: ``x = concat(first n_train[l] rows of every block l (rows with entity_mask == 0
   zeroed), flattened, last_action) -> Linear(hidden) -> ReLU -> GRUCell(hidden) -> Linear(A)``.
 - ``attention``: ``token = Linear(F + k, hidden) -> ReLU -> Linear(hidden, hidden)`` per entity
-  row (the row, plus its last ``k = relative_features`` columns minus the own row's); one
+  row (the row, plus its last ``k = relative_features`` columns minus the own row's; computed
+  for attended rows only); one
   multi-head attention layer in which the agent's own token (row 0) queries all rows
   (rows with ``entity_mask == 0`` get no weight; row 0 always counts as present); then
   ``concat(attention output, own token, last_action) -> Linear(hidden) -> ReLU -> GRUCell ->
@@ -42,6 +43,13 @@ Batches
   (a newly appearing agent starts fresh). Returns ``{QF_PREDS: [B, T, A],
   Columns.STATE_OUT: {HIDDEN_STATE: [B, H]}}``. The per-row encoding runs batched over all
   ``T``; only the GRU is unrolled step by step.
+- ``compute_q_values_packed(obs, batch_sizes, target=...)`` (the learner): sequences that all
+  start from the initial (zero) state, in ``torch.nn.utils.rnn.PackedSequence`` order (no time
+  axis: obs entries ``[M, ...]``; first step 0 of every sequence, longest first, then step 1 of
+  the ``batch_sizes[1]`` sequences still running, ...). Returns ``QF_PREDS [M, A]``. Nothing is
+  computed for steps outside a sequence, and at step ``t`` the GRU runs on the ``batch_sizes[t]``
+  sequences that last that long, so a learner that packs only the steps agents are present
+  skips the absent ones (a third of the GRU work in in-domain MPEv2 batches).
 - ``forward_inference`` / ``forward_exploration`` (env runners): obs ``[B, 1, ...]`` and
   ``STATE_IN`` ``{HIDDEN_STATE: [B, H]}``; returns ``{Columns.ACTIONS: [B, 1] int64,
   Columns.STATE_OUT: {HIDDEN_STATE: [B, H]}}``. The actions keep the time axis because RLlib's
@@ -148,11 +156,16 @@ class _AttentionEncoder(nn.Module):
             tail = rows[..., -self.relative :]
             rel = (tail - tail[..., :1, :]) * mask.unsqueeze(-1)
             rows = torch.cat([rows, rel], dim=-1)
-        tokens = self.token(rows)  # [..., E, H]
-        tokens = tokens.reshape(-1, n_rows, tokens.shape[-1])
+        rows = rows.reshape(-1, rows.shape[-1])
         ignore = ~mask.reshape(-1, n_rows)
         # The own row always counts as present (also guards all-padding learner rows against NaN).
         ignore[:, 0] = False
+        # Tokens of the attended rows only (in-domain MPEv2: under half of them): an ignored row
+        # gets softmax weight exactly 0, so its token (0 here) changes neither output nor gradient.
+        kept = torch.nonzero(~ignore.reshape(-1)).squeeze(1)
+        kept_tokens = self.token(rows.index_select(0, kept))
+        tokens = kept_tokens.new_zeros(rows.shape[0], kept_tokens.shape[-1]).index_copy(0, kept, kept_tokens)
+        tokens = tokens.reshape(-1, n_rows, tokens.shape[-1])
         own = tokens[:, 0]
         att = self._own_query_attention(own, tokens, ignore)
         x = torch.cat([att, own, last_action.reshape(-1, last_action.shape[-1])], dim=-1)
@@ -286,10 +299,41 @@ class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI
         q = nets["head"](torch.stack(hs, dim=1))  # [B, T, A]
         return {QF_PREDS: q, Columns.STATE_OUT: {HIDDEN_STATE: h}}
 
+    def _unroll_packed(
+        self, nets: nn.ModuleDict, obs: Mapping[str, torch.Tensor], batch_sizes: Sequence[int]
+    ) -> torch.Tensor:
+        x = nets["encoder"](obs[Keys.ENTITIES].float(), obs[Keys.ENTITY_MASK] != 0, obs[Keys.LAST_ACTION].float())
+        if x.shape[0] != sum(batch_sizes):
+            raise ValueError(f"packed obs have {x.shape[0]} rows, batch_sizes sum to {sum(batch_sizes)}")
+        gru = nets["gru"]
+        h = x.new_zeros(batch_sizes[0] if batch_sizes else 0, self.hidden_dim)
+        hs = []
+        # split, not slicing: one backward cat instead of a zero-filled [M, H] per step.
+        for xi, bs in zip(x.split(list(batch_sizes)), batch_sizes, strict=True):
+            h = gru(xi, h[:bs])
+            hs.append(h)
+        return nets["head"](torch.cat(hs) if hs else x.new_zeros(0, self.hidden_dim))
+
     # ------------------------------------------------------------------ QNetAPI
     @override(QNetAPI)
     def compute_q_values(self, batch: dict[str, Any]) -> dict[str, Any]:
         return self._unroll(self.nets, batch)
+
+    def compute_q_values_packed(
+        self, obs: Mapping[str, torch.Tensor], batch_sizes: Sequence[int], *, target: bool = False
+    ) -> dict[str, torch.Tensor]:
+        """Q-values ``{QF_PREDS: [M, A]}`` of packed sequences (see the module docstring).
+
+        Args:
+            obs: ``entities [M, E, F]``, ``entity_mask [M, E]``, ``last_action [M, A]``.
+            batch_sizes: sequences still running at each step (non-increasing, summing to ``M``).
+            target: use the target networks (no gradient).
+        """
+        if target:
+            nets = self._require_targets()
+            with torch.no_grad():
+                return {QF_PREDS: self._unroll_packed(nets, obs, batch_sizes)}
+        return {QF_PREDS: self._unroll_packed(self.nets, obs, batch_sizes)}
 
     # ------------------------------------------------------------------ forward passes
     @override(TorchRLModule)

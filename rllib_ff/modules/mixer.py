@@ -137,17 +137,26 @@ class QMixer(nn.Module):
         self.V = nn.Sequential(nn.Linear(state_dim, embed_dim), nn.ReLU(), nn.Linear(embed_dim, 1))
 
     def forward(self, q: torch.Tensor, state: torch.Tensor, agent_mask: torch.Tensor | None = None) -> torch.Tensor:
-        """``q [B, T, N]``, ``state [B, T, S]``, ``agent_mask [B, T, N]`` bool ``-> q_tot [B, T]``."""
-        if q.shape[-1] != self.n_agents:
-            raise ValueError(f"q has {q.shape[-1]} agents, the mixer was built for {self.n_agents}")
+        """``q [B, T, n]``, ``state [B, T, S]``, ``agent_mask [B, T, n]`` bool ``-> q_tot [B, T]``.
+
+        ``n <= N``: the first ``n`` agent slots; the rest count as absent (their rows of ``w1``
+        are not computed: the same ``q_tot`` and gradients as with ``N`` slots, absent ones
+        padded, for less work).
+        """
+        n = q.shape[-1]
+        if not 1 <= n <= self.n_agents:
+            raise ValueError(f"q has {n} agents, the mixer was built for {self.n_agents}")
         if state.shape[-1] != self.state_dim:
             raise ValueError(f"state has {state.shape[-1]} features, the mixer was built for {self.state_dim}")
         present = _present(q, agent_mask)
         lead = q.shape[:-1]
         q = torch.where(present, q, torch.zeros_like(q))
-        keep = present.unsqueeze(-1).to(q.dtype)  # [.., N, 1]
+        keep = present.unsqueeze(-1).to(q.dtype)  # [.., n, 1]
 
-        w1 = self.hyper_w1(state).reshape(*lead, self.n_agents, self.embed_dim)
+        hyper_in, act, hyper_out = self.hyper_w1
+        cols = n * self.embed_dim  # agent-major columns: the first n agents' rows of w1
+        w1 = nn.functional.linear(act(hyper_in(state)), hyper_out.weight[:cols], hyper_out.bias[:cols])
+        w1 = w1.reshape(*lead, n, self.embed_dim)
         w_final = self.hyper_w_final(state).reshape(*lead, self.embed_dim, 1)
         if self.activation == "abs":
             w1 = w1.abs()

@@ -56,7 +56,7 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
 
     def _tensors(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         # Agent slots after the last one ever present in this batch hold nothing: leave them out
-        # of the GRU unroll (in-domain Spread uses 4 of 7 slots) and pad their Qs back later.
+        # of the GRU unroll and the mixer (in-domain Spread uses 4 of 7 slots).
         used = np.flatnonzero(batch[C.PRESENT].any(axis=(0, 1)))
         n_used = int(used[-1]) + 1 if len(used) else 1
         out = {}
@@ -67,7 +67,41 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
         return out
 
     def _agent_q(self, b: dict[str, torch.Tensor], *, target: bool) -> torch.Tensor:
-        """Per-agent Q-values ``[B, T+1, N, A]`` from the whole episode (GRU unrolled over T+1)."""
+        """Per-agent Q-values ``[B, T+1, N, A]``; zero where the agent is absent.
+
+        Each (episode, slot) present in one contiguous span (MPEv2: agents enter once and leave
+        once) is one sequence starting from a zero GRU state at its first present step; only
+        present steps are encoded and unrolled (packed, longest first). Absent steps' Qs are
+        never read by the loss (the mixer and the targets mask inactive agents), so the loss and
+        its gradients equal those of :meth:`_agent_q_reference`.
+        """
+        packing = _packing(b[C.PRESENT])
+        if packing is None:
+            return self._agent_q_reference(b, target=target)
+        flat, batch_sizes = packing
+        ent = b[C.OBS_ENTITIES]
+        bsz, t1, n = ent.shape[:3]
+        rows = bsz * t1 * n
+
+        def pick(x: torch.Tensor) -> torch.Tensor:  # [B, T+1, N, ...] -> [M, ...] in packed order
+            return x.reshape(rows, *x.shape[3:]).index_select(0, flat)
+
+        obs = {
+            Keys.ENTITIES: pick(ent),
+            Keys.ENTITY_MASK: pick(b[C.OBS_ENTITY_MASK]),
+            Keys.LAST_ACTION: pick(b[C.OBS_LAST_ACTION]),
+        }
+        q = self.module[AGENT_MODULE].compute_q_values_packed(obs, batch_sizes, target=target)[QF_PREDS]
+        out = q.new_zeros(rows, q.shape[-1]).index_copy(0, flat, q)
+        return out.reshape(bsz, t1, n, -1)
+
+    def _agent_q_reference(self, b: dict[str, torch.Tensor], *, target: bool) -> torch.Tensor:
+        """The slow reference of :meth:`_agent_q`: every slot unrolled over all ``T+1`` steps.
+
+        The GRU steps over ``[B*N, T+1]`` with a reset at every slot's first present step. Used
+        when a slot is present in more than one span (re-initialised at each entry), and by the
+        tests as the reference the packed unroll must match.
+        """
         ent = b[C.OBS_ENTITIES]
         bsz, t1, n = ent.shape[:3]
 
@@ -100,14 +134,14 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
         return q.reshape(bsz, n, t1, -1).transpose(1, 2)
 
     def _update_from_arrays(self, batch: dict[str, np.ndarray]) -> None:
-        n_agents = batch[C.PRESENT].shape[2]
+        # The used slots only (see _tensors): the mixer treats the slots after them as absent.
         b = self._tensors(batch)
         mixer = self.module[MIXER_MODULE]
-        active = _pad_agents(b[C.ACTIVE].bool(), n_agents)
-        actions = _pad_agents(b[C.ACTIONS].long(), n_agents)
-        q = _pad_agents(self._agent_q(b, target=False), n_agents)  # [B, T+1, N, A]
+        active = b[C.ACTIVE].bool()
+        actions = b[C.ACTIONS].long()
+        q = self._agent_q(b, target=False)  # [B, T+1, n, A]
         with torch.no_grad():
-            q_next_target = _pad_agents(self._agent_q(b, target=True), n_agents)[:, 1:]
+            q_next_target = self._agent_q(b, target=True)[:, 1:]
             if self.config.double_q:
                 best = q[:, 1:].detach().argmax(-1, keepdim=True)
             else:
@@ -136,9 +170,32 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
 _AGENT_AXIS = frozenset({C.OBS_ENTITIES, C.OBS_ENTITY_MASK, C.OBS_LAST_ACTION, C.PRESENT, C.ACTIVE, C.ACTIONS})
 
 
-def _pad_agents(x: torch.Tensor, n: int) -> torch.Tensor:
-    """Zero-pad the agent axis (dim 2) back to ``n`` slots (padded slots are inactive)."""
-    if x.shape[2] == n:
-        return x
-    pad = torch.zeros((*x.shape[:2], n - x.shape[2], *x.shape[3:]), dtype=x.dtype, device=x.device)
-    return torch.cat([x, pad], dim=2)
+def _packing(present: torch.Tensor) -> tuple[torch.Tensor, list[int]] | None:
+    """Packed order of the present steps of ``present [B, T+1, N]``, or None if a slot has gaps.
+
+    Returns ``(flat, batch_sizes)``: ``flat [M]`` indexes the flattened ``[B*(T+1)*N]`` steps in
+    ``PackedSequence`` order (step 0 of every (episode, slot) sequence, longest first, then
+    step 1, ...), ``batch_sizes[t]`` = sequences longer than ``t``.
+    """
+    bsz, t1, n = present.shape
+    p = present.transpose(1, 2).reshape(bsz * n, t1)  # one row per (episode, slot)
+    count = p.sum(1)
+    seq = torch.nonzero(count > 0).squeeze(1)
+    if not len(seq):
+        return None
+    p, count = p[seq], count[seq]
+    steps = torch.arange(t1, device=p.device)
+    start = torch.where(p, steps, t1).amin(1)
+    end = torch.where(p, steps, -1).amax(1)
+    if bool((end - start + 1 != count).any()):
+        return None  # a slot that leaves and comes back: re-initialised at each entry
+    order = torch.argsort(count, descending=True, stable=True)
+    seq, count, start = seq[order], count[order], start[order]
+    t_max = int(count[0])
+    sizes = (count[None, :] > steps[:t_max, None]).sum(1)  # [t_max], non-increasing
+    tau = torch.repeat_interleave(steps[:t_max], sizes)  # step within the sequence
+    offsets = torch.cumsum(sizes, 0) - sizes
+    idx = torch.arange(len(tau), device=p.device) - offsets[tau]  # sequence (sorted) at each packed row
+    ep, slot = seq[idx] // n, seq[idx] % n
+    flat = (ep * t1 + start[idx] + tau) * n + slot
+    return flat, sizes.tolist()
