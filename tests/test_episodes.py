@@ -531,3 +531,26 @@ def test_replay_bad_episodes():
     with pytest.raises(ValueError, match="list"):
         buf.add(fake_episode(3, 1.0))
     assert len(buf) == 0
+
+
+def test_replay_stores_used_slots_only():
+    """Slots after the last present one are dropped on add; a batch pads to its widest episode."""
+    buf = EpisodeReplayBuffer(4, seed=0)
+    narrow, wide = fake_episode(3, 1.0, n=4), fake_episode(2, 2.0, n=4)
+    for ep, used in ((narrow, 1), (wide, 3)):
+        ep[EpisodeCols.PRESENT][:, used:] = False
+        ep[EpisodeCols.ACTIVE][:, used:] = False
+        ep[EpisodeCols.OBS_ENTITIES][:, used:] = 0.0
+    buf.add([narrow, wide])
+    assert [ep[EpisodeCols.OBS_ENTITIES].shape[1] for ep in buf._episodes] == [1, 3]
+    assert all(
+        ep[k].shape[1] == ep[EpisodeCols.PRESENT].shape[1] for ep in buf._episodes for k in EpisodeCols.AGENT_AXIS
+    )
+    batch = buf.sample(2)
+    assert batch[EpisodeCols.OBS_ENTITIES].shape == (2, 4, 3, E, F)
+    assert batch[EpisodeCols.ACTIONS].shape == (2, 3, 3)
+    i = int(np.argmin(batch[EpisodeCols.REWARD][:, 0]))  # the narrow one (marker 1.0)
+    assert batch[EpisodeCols.PRESENT][i, :, :1].all() and not batch[EpisodeCols.PRESENT][i, :, 1:].any()
+    assert (batch[EpisodeCols.OBS_ENTITIES][i, :, 0] == 1.0).all() and not batch[EpisodeCols.OBS_ENTITIES][
+        i, :, 1:
+    ].any()

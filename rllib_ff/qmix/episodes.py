@@ -92,6 +92,8 @@ class EpisodeCols:
     STEP_TIME = (ACTIONS, REWARD, TERMINATED, FILLED)
     #: Keys without a time axis.
     STATIC = (ENTITY_TYPE,)
+    #: Keys with an agent-slot axis (axis 1 of an episode, axis 2 of a replay batch).
+    AGENT_AXIS = (OBS_ENTITIES, OBS_ENTITY_MASK, OBS_LAST_ACTION, PRESENT, ACTIVE, ACTIONS)
     ALL = OBS_TIME + STEP_TIME + STATIC
 
 

@@ -10,6 +10,10 @@ time-aligned joint batches QMIX needs, so QMIX keeps its own buffer of converted
   ``[B, T_max+1, ...]``, transition-time keys (:attr:`EpisodeCols.STEP_TIME`) ``[B, T_max, ...]``
   with ``filled=False`` (and ``present``/``active`` False, ``reward`` 0) on padding; the static
   ``entity_type`` becomes ``[B, E]`` so every key has the batch axis first.
+- Stored episodes keep only their agent slots up to the last one ever present (in-domain
+  MPEv2: at most 4 of 7; the slots after it hold only zeros): the replay's memory shrinks by
+  that share. A sampled batch is zero-padded on the agent axis to the widest of its episodes,
+  so it has at most the episodes' ``N`` slots (slots past the batch's width are absent).
 - :meth:`get_state` / :meth:`set_state` give a picklable snapshot (plain python + numpy) of the
   stored episodes, counters and the sampling generator, for algorithm checkpoints.
 """
@@ -55,7 +59,14 @@ def _check_episode(ep: Mapping[str, np.ndarray], i: int) -> dict[str, np.ndarray
     bad += [k for k in EpisodeCols.OBS_TIME if len(ep[k]) != t_len + 1]
     if bad:
         raise ValueError(f"episodes[{i}]: key(s) {bad} do not have T={t_len} (steps) / T+1 (observations) entries")
-    return {k: np.asarray(ep[k]) for k in EpisodeCols.ALL}
+    out = {k: np.asarray(ep[k]) for k in EpisodeCols.ALL}
+    used = np.flatnonzero(out[EpisodeCols.PRESENT].any(axis=0))
+    n_used = int(used[-1]) + 1 if len(used) else 1
+    if n_used < out[EpisodeCols.PRESENT].shape[1]:
+        # A copy, so the full-width arrays can be freed.
+        for k in EpisodeCols.AGENT_AXIS:
+            out[k] = out[k][:, :n_used].copy()
+    return out
 
 
 class EpisodeReplayBuffer:
@@ -131,12 +142,18 @@ def stack_episodes(episodes: list[Mapping[str, np.ndarray]]) -> dict[str, np.nda
     lengths = [len(ep[EpisodeCols.REWARD]) for ep in episodes]
     t_max = max(lengths)
     out: dict[str, np.ndarray] = {}
+    n_max = max(ep[EpisodeCols.PRESENT].shape[1] for ep in episodes)
     for key in EpisodeCols.OBS_TIME + EpisodeCols.STEP_TIME:
         extra = 1 if key in EpisodeCols.OBS_TIME else 0
         first = episodes[0][key]
-        arr = np.zeros((b, t_max + extra, *first.shape[1:]), dtype=first.dtype)
+        inner = (n_max, *first.shape[2:]) if key in EpisodeCols.AGENT_AXIS else first.shape[1:]
+        arr = np.zeros((b, t_max + extra, *inner), dtype=first.dtype)
         for i, ep in enumerate(episodes):
-            arr[i, : lengths[i] + extra] = ep[key]
+            v = ep[key]
+            if key in EpisodeCols.AGENT_AXIS:
+                arr[i, : lengths[i] + extra, : v.shape[1]] = v
+            else:
+                arr[i, : lengths[i] + extra] = v
         out[key] = arr
     for key in EpisodeCols.STATIC:
         out[key] = np.stack([ep[key] for ep in episodes])

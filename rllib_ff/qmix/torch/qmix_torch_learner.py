@@ -61,7 +61,7 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
         n_used = int(used[-1]) + 1 if len(used) else 1
         out = {}
         for k, v in batch.items():
-            if k in _AGENT_AXIS:
+            if k in C.AGENT_AXIS:
                 v = v[:, :, :n_used] if v.ndim >= 3 else v
             out[k] = torch.from_numpy(np.ascontiguousarray(v)).to(self._device)
         return out
@@ -164,10 +164,6 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
         self.metrics.log_value((ALL_MODULES, TD_LOSS), float(loss.detach()), window=1)
         self.metrics.log_value((ALL_MODULES, Q_TOT_MEAN), float((q_tot.detach() * mask).sum()) / denom, window=1)
         self.metrics.log_value((ALL_MODULES, TARGET_MEAN), float((targets * mask).sum()) / denom, window=1)
-
-
-#: Batch keys with an agent axis at dim 2 (``[B, T(+1), N, ...]``).
-_AGENT_AXIS = frozenset({C.OBS_ENTITIES, C.OBS_ENTITY_MASK, C.OBS_LAST_ACTION, C.PRESENT, C.ACTIVE, C.ACTIONS})
 
 
 def _packing(present: torch.Tensor) -> tuple[torch.Tensor, list[int]] | None:
