@@ -1,11 +1,13 @@
-"""End-to-end QMIX training throughput on MPEv2 Spread (in-domain) against RLlib's sampling-only rate.
+"""End-to-end QMIX training throughput on MPEv2 (in-domain) against the sampler's and the learner's ceilings.
 
 What is measured (all in ONE run, one method after the other, each on a fresh algorithm)
 -------------------------------------------------------------------------------------
-For every method (default: QMIX-MLP and QMIX-Attention) the config is exactly
-``rllib_ff.experiment.build_config("spread", method, seed=0)`` (paper defaults: one remote env
-runner with 8 envs, batches of 32 episodes, 1 update per iteration), on
-``ray.init(num_cpus=2, include_dashboard=False)``.
+For every method (default: all four QMIX / FF rows) the config is exactly
+``rllib_ff.experiment.build_config(env, method, seed=0, overrides=...)`` (``--env``, default
+``spread``; ``--set key=value`` overrides, values parsed as YAML scalars, e.g.
+``--set num_updates_per_iteration=8 lr=1e-3``): the project defaults of that env (one remote env
+runner; Spread 8 envs, Tag 32; batches of 32 episodes; ``num_updates_per_iteration`` updates per
+iteration, as configured), on ``ray.init(num_cpus=2, include_dashboard=False)``.
 
 - **end-to-end** (sampling plus learning): the algorithm is built (build time is excluded), then
   warmed up with ``--warmup-iters`` ``algo.train()`` calls, continued until the replay holds at
@@ -15,13 +17,19 @@ runner with 8 envs, batches of 32 episodes, 1 update per iteration), on
   ``num_env_steps_sampled_lifetime`` over the window divided by that time. The learner updates in
   the window are counted (replay batches drawn) and printed with the ``num_updates`` of
   ``result["learners"]``.
+- **learner**: every update of the window is timed on the driver (the local learner's
+  ``update_from_arrays`` call); printed: the median ms per update, updates per env step, and the
+  learner-bound ceiling they imply, ``1 / (median update s * updates per env step)``: the rate
+  if the learner never waited for the sampler.
 - **sampling-only**: right after, the same algorithm's env runner (same QMIX agent module, same
-  weights and epsilon, no learning) runs ``runner.sample(num_episodes=8)`` (then ``get_metrics()``,
+  weights and epsilon, no learning) runs ``runner.sample(num_episodes=<episodes per iteration>)``
+  (then ``get_metrics()``,
   dropped, as the training loop does, so that metrics do not pile up on the runner) through
   ``foreach_env_runner`` for ``--seconds``; rate = env steps of the returned episodes / driver wall
   time of the calls (the rate inside ``sample`` alone, timed on the runner, is printed too).
-- **ratio** end-to-end / sampling-only, and the target per method: >= 600 env steps/s end-to-end
-  (the paper's GPU rig: 646), stretch 1,500.
+- **ratio** end-to-end / sampling-only, and the **fraction** of ``min(sampling-only, learner
+  ceiling)`` reached end-to-end (1.0: the loop overlaps perfectly and runs at the slower side's
+  pace); the target per (env, backbone) where one is set (:data:`TARGETS`).
 - **where the time goes** per iteration of the window (mean ms), timed in this script around the
   algorithm's own calls (instance wrappers, no library change). On the driver: sampling (fetching
   the runner's result; with ``overlap_sampling`` mostly a wait), replay batch, learner (updates and
@@ -37,7 +45,9 @@ runner with 8 envs, batches of 32 episodes, 1 update per iteration), on
   holds the local learner and the replay; a process-lifetime peak, so a later method's figure
   includes the earlier ones) and the env runner actor's own peak RSS (asked for through
   ``foreach_env_runner``), in MiB, plus their total; and the replay's size now and extrapolated
-  to its capacity.
+  to its capacity. ``--full-replay`` then fills the replay to its capacity with copies of its
+  episodes (real shapes, separate arrays) and prints the driver's peak RSS after that: the
+  driver + runner peak a long run reaches.
 
 - **FlickerFusion's overhead**: for ``ff_*`` methods, the extra wall time per env step against
   the backbone (``qmix_*``), end-to-end and sampling-only, and the time spent inside the
@@ -45,9 +55,9 @@ runner with 8 envs, batches of 32 episodes, 1 update per iteration), on
   directly, so it does not depend on run-to-run noise). ``--repeats N`` runs the methods ``N`` times
   in rotation and reports medians (and each repeat's overhead): single windows vary by a few %.
 
-Usage: ``.venv/bin/python scripts/bench_train.py [--seconds 60] [--warmup-iters 5]
-[--methods qmix_mlp qmix_attention] [--repeats 1] [--quick]``. Use an otherwise idle machine: the header
-prints the load average at the start.
+Usage: ``.venv/bin/python scripts/bench_train.py [--env spread] [--set KEY=VALUE ...] [--seconds 60]
+[--warmup-iters 5] [--methods qmix_mlp qmix_attention] [--repeats 1] [--full-replay] [--quick]``.
+Use an otherwise idle machine: the header prints the load average at the start.
 """
 
 from __future__ import annotations
@@ -66,13 +76,14 @@ from typing import Any
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-ENV = "spread"
 SEED = 0
 NUM_CPUS = 2
-SAMPLE_EPISODES = 8  # episodes per sampling-only call (= envs per runner: one episode per env)
-TARGET = 600.0
-PAPER_RATE = 646.0
-STRETCH = 1500.0
+#: (env, backbone) -> (target, stretch) end-to-end env steps/s on 2 CPUs at the project defaults.
+TARGETS: dict[tuple[str, str], tuple[float, float]] = {
+    ("spread", "mlp"): (1000.0, 1300.0),
+    ("spread", "attention"): (500.0, 800.0),
+    ("tag", "mlp"): (2000.0, 2500.0),
+}
 DEFAULT_SECONDS = 60.0
 QUICK_SECONDS = 10.0
 
@@ -180,6 +191,9 @@ class PhaseTimer:
 
     seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys(PHASES, 0.0))
     calls: dict[str, int] = field(default_factory=lambda: dict.fromkeys(PHASES, 0))
+    #: Seconds of each learner call that followed a replay batch (an update, not a target copy).
+    update_s: list[float] = field(default_factory=list)
+    _batch_pending: bool = False
 
     def wrap(self, phase: str, fn: Callable[..., Any]) -> Callable[..., Any]:
         def timed(*args: Any, **kwargs: Any) -> Any:
@@ -192,6 +206,31 @@ class PhaseTimer:
 
         return timed
 
+    def wrap_replay(self, fn: Callable[..., Any]) -> Callable[..., Any]:
+        timed = self.wrap(REPLAY, fn)
+
+        def sample(*args: Any, **kwargs: Any) -> Any:
+            out = timed(*args, **kwargs)
+            self._batch_pending = True
+            return out
+
+        return sample
+
+    def wrap_learner(self, fn: Callable[..., Any]) -> Callable[..., Any]:
+        def call(*args: Any, **kwargs: Any) -> Any:
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                dt = time.perf_counter() - t0
+                self.seconds[LEARNER] += dt
+                self.calls[LEARNER] += 1
+                if self._batch_pending:
+                    self.update_s.append(dt)
+                    self._batch_pending = False
+
+        return call
+
     def snapshot(self) -> tuple[dict[str, float], dict[str, int]]:
         return dict(self.seconds), dict(self.calls)
 
@@ -200,8 +239,8 @@ def instrument(algo: Any) -> PhaseTimer:
     """Time the algorithm's sampling, replay sampling, learner calls and weight sync (instance attributes)."""
     timer = PhaseTimer()
     algo._sample = timer.wrap(SAMPLING, algo._sample)
-    algo.replay.sample = timer.wrap(REPLAY, algo.replay.sample)
-    algo._on_learners = timer.wrap(LEARNER, algo._on_learners)
+    algo.replay.sample = timer.wrap_replay(algo.replay.sample)
+    algo._on_learners = timer.wrap_learner(algo._on_learners)
     group = algo.env_runner_group
     group.sync_weights = timer.wrap(SYNC, group.sync_weights)
     group.sync_env_runner_states = timer.wrap(STATE_SYNC, group.sync_env_runner_states)
@@ -213,6 +252,11 @@ def instrument(algo: Any) -> PhaseTimer:
 class Result:
     method: str
     baseline: str | None
+    env: str = "spread"
+    backbone: str = "mlp"
+    episodes_per_sample: int = 0
+    update_ms: list[float] = field(default_factory=list)
+    full_replay_driver_rss_mib: float = 0.0
     overlap: Any = None
     build_s: float = 0.0
     warmup_iters: int = 0
@@ -251,6 +295,26 @@ class Result:
     @property
     def ratio(self) -> float:
         return self.rate / self.sample_rate if self.sample_rate > 0 else 0.0
+
+    @property
+    def update_median_ms(self) -> float:
+        return statistics.median(self.update_ms) if self.update_ms else 0.0
+
+    @property
+    def updates_per_step(self) -> float:
+        return self.updates / self.steps if self.steps else 0.0
+
+    @property
+    def learner_ceiling(self) -> float:
+        """Env steps/s if the learner never waited: 1 / (median update s * updates per env step)."""
+        per_step_s = self.update_median_ms / 1e3 * self.updates_per_step
+        return 1.0 / per_step_s if per_step_s > 0 else float("inf")
+
+    @property
+    def fraction(self) -> float:
+        """End-to-end rate / min(sampling-only, learner ceiling)."""
+        bound = min(self.sample_rate, self.learner_ceiling)
+        return self.rate / bound if bound > 0 else 0.0
 
     @property
     def steps_per_iter(self) -> float:
@@ -315,17 +379,44 @@ def on_runner(algo: Any, fn: Callable[[Any], Any]) -> Any:
     return value
 
 
-def bench_method(method: str, baseline: str | None, *, seconds: float, warmup_iters: int, log: Callable) -> Result:
+def fill_replay(replay: Any) -> int:
+    """Fill ``replay`` to capacity with copies of its episodes (separate arrays); episodes added."""
+    stored = list(replay._episodes)
+    missing = replay.capacity - len(stored)
+    for i in range(missing):
+        replay.add([{k: v.copy() for k, v in stored[i % len(stored)].items()}])
+    return max(missing, 0)
+
+
+def bench_method(
+    method: str,
+    baseline: str | None,
+    *,
+    env: str,
+    overrides: dict[str, Any],
+    seconds: float,
+    warmup_iters: int,
+    full_replay: bool,
+    log: Callable,
+) -> Result:
     from rllib_ff.experiment import build_config
 
-    config = build_config(ENV, method, seed=SEED)
+    config = build_config(env, method, seed=SEED, overrides=overrides)
     if config.num_env_runners != 1:
         raise RuntimeError(f"expected num_env_runners=1, got {config.num_env_runners}")
-    res = Result(method, baseline, train_batch_size=int(config.train_batch_size))
+    episodes = int(config.episodes_per_sample)
+    res = Result(
+        method,
+        baseline,
+        env=env,
+        backbone=config.backbone,
+        episodes_per_sample=episodes,
+        train_batch_size=int(config.train_batch_size),
+    )
     res.replay_capacity = int(config.replay_buffer_config["capacity"])
     res.overlap = getattr(config, "overlap_sampling", None)
     log(
-        f"config: {ENV} {config.env_config.get('domain')}, backbone={config.backbone}, "
+        f"config: {env} {config.env_config.get('domain')}, backbone={config.backbone}, "
         f"num_env_runners={config.num_env_runners}, {config.num_envs_per_env_runner} envs/runner, "
         f"{config.episodes_per_sample} episodes/iteration, train_batch_size={config.train_batch_size} episodes, "
         f"{config.num_updates_per_iteration} update(s)/iteration, replay capacity {res.replay_capacity} episodes, "
@@ -374,6 +465,7 @@ def bench_method(method: str, baseline: str | None, *, seconds: float, warmup_it
         phases1, calls1 = timer.snapshot()
         res.steps = lifetime_steps(result) - steps0
         res.updates = calls1[REPLAY] - calls0[REPLAY]
+        res.update_ms = [1e3 * x for x in timer.update_s[-res.updates :]] if res.updates else []
         res.target_updates = algo._num_target_updates - targets0
         res.phase_s = {p: phases1[p] - phases0[p] for p in PHASES}
         res.timers = {k: float(v) for k, v in result.get("timers", {}).items()}
@@ -385,10 +477,10 @@ def bench_method(method: str, baseline: str | None, *, seconds: float, warmup_it
             res.runner_s.pop(R_CONVERT, None)
         res.runner_rss_e2e_mib = on_runner(algo, runner_peak_rss_mib)
         # Sampling only: the same env runner, module and weights; no learning (first call not counted).
-        on_runner(algo, lambda r: runner_sample_only(r, SAMPLE_EPISODES))
+        on_runner(algo, lambda r: runner_sample_only(r, episodes))
         while res.sample_calls == 0 or res.sample_wall_s < seconds:
             t0 = time.perf_counter()
-            steps, inside = on_runner(algo, lambda r: runner_sample_only(r, SAMPLE_EPISODES))
+            steps, inside = on_runner(algo, lambda r: runner_sample_only(r, episodes))
             res.sample_wall_s += time.perf_counter() - t0
             res.sample_inside_s += inside
             res.sample_steps += steps
@@ -398,6 +490,9 @@ def bench_method(method: str, baseline: str | None, *, seconds: float, warmup_it
         res.driver_rss_mib = peak_rss_mib()
         res.replay_episodes = len(algo.replay)
         res.replay_mib = replay_nbytes(algo.replay) / 2**20
+        if full_replay:
+            fill_replay(algo.replay)
+            res.full_replay_driver_rss_mib = peak_rss_mib()
     finally:
         algo.stop()
     report_method(res, log)
@@ -423,10 +518,16 @@ def report_method(r: Result, log: Callable) -> None:
     inside = r.sample_steps / max(r.sample_inside_s, 1e-9)
     log(
         f"sampling-only {m}: {r.sample_rate:,.0f} env steps/s ({r.sample_steps:,} env steps in "
-        f"{r.sample_wall_s:.1f} s, {r.sample_calls} x runner.sample(num_episodes={SAMPLE_EPISODES}); "
+        f"{r.sample_wall_s:.1f} s, {r.sample_calls} x runner.sample(num_episodes={r.episodes_per_sample}); "
         f"{inside:,.0f} env steps/s inside the runner)"
     )
+    log(
+        f"learner {m}: median update {r.update_median_ms:.1f} ms ({len(r.update_ms)} updates), "
+        f"{1e3 * r.updates_per_step:.2f} updates per 1000 env steps -> learner-bound ceiling "
+        f"{r.learner_ceiling:,.0f} env steps/s"
+    )
     log(f"ratio end-to-end / sampling-only {m}: {r.ratio:.2f}")
+    log(f"fraction of min(sampling-only, learner ceiling) reached {m}: {r.fraction:.2f}")
     total = 1e3 * r.wall_s / max(r.iters, 1)
     log(f"per iteration {m} ({r.steps_per_iter:.0f} env steps), mean ms over the window:")
     log(f"  driver (algo.train()) {total:.0f} = {fmt_ms(r.driver_ms)}")
@@ -451,6 +552,12 @@ def report_method(r: Result, log: Callable) -> None:
     )
     log(f"  env runner peak RSS after the end-to-end window (before sampling-only): {r.runner_rss_e2e_mib:,.0f} MiB")
     full = r.replay_mib / max(r.replay_episodes, 1) * r.replay_capacity
+    if r.full_replay_driver_rss_mib:
+        log(
+            f"memory {m} with a full replay ({r.replay_capacity} episodes): driver peak RSS "
+            f"{r.full_replay_driver_rss_mib:,.0f} MiB, env runner peak RSS {r.runner_rss_mib:,.0f} MiB, "
+            f"total {r.full_replay_driver_rss_mib + r.runner_rss_mib:,.0f} MiB"
+        )
     log(
         f"  replay {r.replay_episodes} episodes = {r.replay_mib:.1f} MiB (~{full:,.0f} MiB at capacity "
         f"{r.replay_capacity}); the driver's peak is process-lifetime (includes earlier methods)"
@@ -477,15 +584,24 @@ def report_summary(results: Sequence[Result], log: Callable) -> None:
     log("")
     if repeats > 1:
         log(f"medians over {repeats} repeats (methods run in rotation, each on a fresh algorithm):")
-    log(f"{'method':<18}{'end-to-end':>12}{'sampling-only':>15}{'ratio':>7}{'updates':>9}{'peak RSS MiB':>14}")
+    log(
+        f"{'method':<18}{'end-to-end':>12}{'sampling-only':>15}{'update ms':>11}{'upd/1k steps':>14}"
+        f"{'learner ceiling':>17}{'fraction':>10}{'updates':>9}{'peak RSS MiB':>14}"
+    )
     rows = {}
     for method, rs in by_method.items():
         rate, sample_rate = statistics.median([r.rate for r in rs]), statistics.median([r.sample_rate for r in rs])
+        upd = statistics.median([r.update_median_ms for r in rs])
+        per_k = statistics.median([1e3 * r.updates_per_step for r in rs])
+        ceiling = statistics.median([r.learner_ceiling for r in rs])
+        fraction = statistics.median([r.fraction for r in rs])
         rep = median_result(rs)
         rows[method] = (rate, sample_rate, rs)
         rss = f"{rep.driver_rss_mib + rep.runner_rss_mib:,.0f}"
-        ratio = rate / sample_rate if sample_rate > 0 else 0.0
-        log(f"{method:<18}{rate:>12,.0f}{sample_rate:>15,.0f}{ratio:>7.2f}{rep.updates:>9}{rss:>14}")
+        log(
+            f"{method:<18}{rate:>12,.0f}{sample_rate:>15,.0f}{upd:>11.1f}{per_k:>14.2f}{ceiling:>17,.0f}"
+            f"{fraction:>10.2f}{rep.updates:>9}{rss:>14}"
+        )
     for method, (rate, sample_rate, rs) in rows.items():
         base = rows.get(rs[0].baseline or "")
         if base is None:
@@ -500,15 +616,18 @@ def report_summary(results: Sequence[Result], log: Callable) -> None:
         log(line)
         share = statistics.median([100 * r.dropout_s / max(r.runner_s.get(R_SAMPLE, 0.0), 1e-9) for r in rs])
         log(f"  {R_DROPOUT} itself: {share:.1f}% of the runner's sample time (median; timed on the runner)")
-    for method, (rate, _, _) in rows.items():
+    for method, (rate, _, rs) in rows.items():
+        target = TARGETS.get((rs[0].env, rs[0].backbone))
+        if target is None:
+            continue
         log(
-            f"target >= {TARGET:,.0f} env steps/s end-to-end (paper GPU rig: {PAPER_RATE:,.0f}), "
-            f"stretch {STRETCH:,.0f}: "
-            f"{method} {verdict(rate >= TARGET)}; stretch {verdict(rate >= STRETCH)}"
+            f"target {rs[0].env} {rs[0].backbone} >= {target[0]:,.0f} env steps/s end-to-end, "
+            f"stretch {target[1]:,.0f}: "
+            f"{method} {verdict(rate >= target[0])}; stretch {verdict(rate >= target[1])}"
         )
 
 
-def header(log: Callable, seconds: float, warmup_iters: int) -> None:
+def header(log: Callable, env: str, overrides: dict[str, Any], seconds: float, warmup_iters: int) -> None:
     def version(pkg: str) -> str:
         try:
             return metadata.version(pkg)
@@ -517,8 +636,8 @@ def header(log: Callable, seconds: float, warmup_iters: int) -> None:
 
     load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
     log(
-        f"bench_train: MPEv2 {ENV} in_domain, seed {SEED}, ray.init(num_cpus={NUM_CPUS}), window {seconds:g} s "
-        f"per method, warm-up >= {warmup_iters} iterations"
+        f"bench_train: MPEv2 {env} in_domain, seed {SEED}, ray.init(num_cpus={NUM_CPUS}), window {seconds:g} s "
+        f"per method, warm-up >= {warmup_iters} iterations, overrides {overrides or 'none'}"
     )
     log(
         f"python {platform.python_version()}, ray {version('ray')}, torch {version('torch')}, "
@@ -527,10 +646,41 @@ def header(log: Callable, seconds: float, warmup_iters: int) -> None:
     )
 
 
+def parse_set(items: Sequence[str]) -> dict[str, Any]:
+    """``key=value`` overrides; values are YAML scalars (``1e-3`` a float, ``true`` a bool)."""
+    import yaml
+
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"expected key=value, got {item!r}")
+        # YAML 1.1 reads 1e-3 (no dot) as a string: retry such a value as a float.
+        parsed = yaml.safe_load(value)
+        if isinstance(parsed, str):
+            try:
+                parsed = float(value)
+            except ValueError:
+                pass
+        out[key.strip()] = parsed
+    return out
+
+
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    import mpev2
+
     from rllib_ff.configs import METHODS
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--env", default="spread", choices=list(mpev2.ENVS), help="MPEv2 env (in-domain)")
+    p.add_argument(
+        "--set",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="QMIXConfig overrides on top of the env's defaults, values as YAML scalars",
+    )
+    p.add_argument("--full-replay", action="store_true", help="fill the replay to capacity and print the peak RSS then")
     p.add_argument(
         "--seconds", type=float, default=None, help=f"measured window per method (default {DEFAULT_SECONDS:g})"
     )
@@ -545,6 +695,10 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         args.seconds = QUICK_SECONDS if args.quick else DEFAULT_SECONDS
     if args.seconds <= 0 or args.warmup_iters < 0 or args.repeats < 1:
         p.error("--seconds must be > 0, --warmup-iters >= 0 and --repeats >= 1")
+    try:
+        args.overrides = parse_set(args.set)
+    except ValueError as e:
+        p.error(f"--set: {e}")
     return args
 
 
@@ -562,7 +716,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     def log(line: str) -> None:
         print(line, flush=True)
 
-    header(log, args.seconds, args.warmup_iters)
+    header(log, args.env, args.overrides, args.seconds, args.warmup_iters)
     baselines = dict(METHOD_ROWS)
     started = not ray.is_initialized()
     if started:
@@ -574,7 +728,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                 log(f"== {method} ==" + (f" (repeat {repeat + 1}/{args.repeats})" if args.repeats > 1 else ""))
                 results.append(
                     bench_method(
-                        method, baselines.get(method), seconds=args.seconds, warmup_iters=args.warmup_iters, log=log
+                        method,
+                        baselines.get(method),
+                        env=args.env,
+                        overrides=args.overrides,
+                        seconds=args.seconds,
+                        warmup_iters=args.warmup_iters,
+                        full_replay=args.full_replay,
+                        log=log,
                     )
                 )
     finally:

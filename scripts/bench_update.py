@@ -12,7 +12,9 @@ episode conversion and one learner update, on real MPEv2 episodes at the project
 ``torch.set_num_threads(1)`` (the env runner and the learner each get one core). ``--profile``
 prints a ``torch.profiler`` table of one update. ``--compare-reference`` alternates updates of
 the learner's packed unroll with its slow step-by-step reference (``_agent_q_reference``) in the
-same process and prints both medians, a comparison that holds on a busy machine.
+same process and prints both medians, a comparison that holds on a busy machine. Each time is
+printed as wall time and as the thread's CPU time (``time.thread_time``), which other processes
+on a busy machine inflate far less.
 
 Usage: ``.venv/bin/python scripts/bench_update.py [--env spread] [--method qmix_mlp]
 [--set num_updates_per_iteration=8] [--updates 20] [--episodes 32] [--profile]``.
@@ -73,11 +75,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     runner.module[AGENT_MODULE].epsilon = 1.0
     runner.sample(num_episodes=cfg.num_envs_per_env_runner)  # warm-up
     episodes = []
-    steps, inside = 0, 0.0
+    steps, inside, inside_cpu = 0, 0.0, 0.0
     while len(episodes) < args.episodes:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         eps = runner.sample(num_episodes=cfg.num_envs_per_env_runner)
         inside += time.perf_counter() - t0
+        inside_cpu += time.thread_time() - c0
         steps += sum(ep.env_steps() for ep in eps)
         episodes += eps
     convert_ms = []
@@ -90,7 +93,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     t_len = statistics.median(len(a["reward"]) for a in arrays)
     print(
         f"{args.env} {args.method}: runner.sample {steps / inside:,.0f} env steps/s "
-        f"({1e3 * inside / steps:.3f} ms per env step, {cfg.num_envs_per_env_runner} envs); "
+        f"({1e3 * inside / steps:.3f} ms per env step, CPU time {1e3 * inside_cpu / steps:.3f} ms; "
+        f"{cfg.num_envs_per_env_runner} envs); "
         f"episode_to_arrays median {statistics.median(convert_ms):.2f} ms per episode (T={t_len:g})"
     )
 
@@ -107,23 +111,29 @@ def main(argv: Sequence[str] | None = None) -> int:
     for _ in range(3):
         learner.update_from_arrays(batch())
     per_variant: dict[str, list[float]] = {v: [] for v in variants}
+    cpu: dict[str, list[float]] = {v: [] for v in variants}
     for _ in range(args.updates):
         for name, fn in variants.items():  # interleaved: load drift hits both alike
             learner._agent_q = fn
             b = batch()
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             learner.update_from_arrays(b)
             per_variant[name].append(1e3 * (time.perf_counter() - t0))
+            cpu[name].append(1e3 * (time.thread_time() - c0))
     learner._agent_q = variants["packed"]
     if args.compare_reference:
         ref = statistics.median(per_variant["reference"])
-        print(f"{args.env} {args.method}: reference (step-by-step) update median {ref:.1f} ms")
+        print(
+            f"{args.env} {args.method}: reference (step-by-step) update median {ref:.1f} ms "
+            f"(CPU time {statistics.median(cpu['reference']):.1f} ms)"
+        )
     times = per_variant["packed"]
     upd = statistics.median(times)
     k = int(cfg.num_updates_per_iteration)
     steps_per_iter = cfg.episodes_per_sample * t_len
     print(
-        f"{args.env} {args.method}: update median {upd:.1f} ms (min {min(times):.1f}, {args.updates} updates, "
+        f"{args.env} {args.method}: update median {upd:.1f} ms (CPU time {statistics.median(cpu['packed']):.1f} ms; "
+        f"min {min(times):.1f}, {args.updates} updates, "
         f"batch {bsz} episodes); {k} updates per {steps_per_iter:g} env steps -> learner-bound ceiling "
         f"{steps_per_iter / (k * upd / 1e3):,.0f} env steps/s"
     )

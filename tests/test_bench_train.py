@@ -1,7 +1,6 @@
-"""End-to-end smoke test of ``scripts/bench_train.py``: a 3 s window of QMIX-MLP on MPEv2 Spread.
-
-Slow (ray start, one algorithm build, a short warm-up and two 3 s windows: well under 60 s on
-2 idle CPUs).
+"""Tests of ``scripts/bench_train.py``: a 3 s window of QMIX-MLP on MPEv2 Spread end to end (slow:
+ray start, one algorithm build, a short warm-up, two 3 s windows and a 100-episode replay fill,
+well under 60 s on 2 idle CPUs), and its arithmetic and argument parsing on their own.
 """
 
 from __future__ import annotations
@@ -32,9 +31,12 @@ def load_bench_train() -> ModuleType:
 @pytest.mark.slow
 def test_bench_train_prints_throughput_sampling_and_memory(capsys: pytest.CaptureFixture[str]) -> None:
     bench = load_bench_train()
-    assert bench.main(["--seconds", "3", "--warmup-iters", "2", "--methods", "qmix_mlp"]) == 0
+    argv = ["--seconds", "3", "--warmup-iters", "2", "--methods", "qmix_mlp", "--full-replay"]
+    argv += ["--set", "num_updates_per_iteration=2", "replay_buffer_config={capacity: 100}"]
+    assert bench.main(argv) == 0
     out = capsys.readouterr().out
     num = r"[\d,]+"
+    assert "2 update(s)/iteration, replay capacity 100 episodes" in out, out
     m = re.search(
         rf"^end-to-end qmix_mlp: ({num}) env steps/s \(({num}) env steps in [\d.]+ s of algo\.train\(\), "
         rf"(\d+) iterations, (\d+) learner updates in the window",
@@ -42,19 +44,54 @@ def test_bench_train_prints_throughput_sampling_and_memory(capsys: pytest.Captur
         re.M,
     )
     assert m, out
-    assert int(m.group(2).replace(",", "")) > 0
-    assert int(m.group(4)) >= 1, "no learner update in the measured window"
+    steps, iters, updates = (int(m.group(k).replace(",", "")) for k in (2, 3, 4))
+    assert steps > 0
+    assert updates == 2 * iters, "num_updates_per_iteration from --set is what the loop runs"
     assert re.search(rf"^sampling-only qmix_mlp: {num} env steps/s ", out, re.M), out
+    m = re.search(
+        rf"^learner qmix_mlp: median update ([\d.]+) ms \((\d+) updates\), ([\d.]+) updates per 1000 env steps "
+        rf"-> learner-bound ceiling ({num}) env steps/s$",
+        out,
+        re.M,
+    )
+    assert m, out
+    assert float(m.group(1)) > 0 and int(m.group(2)) == updates
+    assert float(m.group(3)) == pytest.approx(1e3 * updates / steps, abs=0.01)
     assert re.search(r"^ratio end-to-end / sampling-only qmix_mlp: \d+\.\d\d$", out, re.M), out
+    assert re.search(r"^fraction of min\(sampling-only, learner ceiling\) reached qmix_mlp: \d+\.\d\d$", out, re.M)
     assert re.search(
         rf"^memory qmix_mlp: driver peak RSS {num} MiB, env runner peak RSS {num} MiB, total {num} MiB$", out, re.M
     ), out
     assert re.search(
-        r"^target >= 600 env steps/s end-to-end \(paper GPU rig: 646\), stretch 1,500: "
+        rf"^memory qmix_mlp with a full replay \(100 episodes\): driver peak RSS {num} MiB, "
+        rf"env runner peak RSS {num} MiB, total {num} MiB$",
+        out,
+        re.M,
+    ), out
+    assert re.search(
+        r"^target spread mlp >= 1,000 env steps/s end-to-end, stretch 1,300: "
         r"qmix_mlp (MET|NOT MET); stretch (MET|NOT MET)$",
         out,
         re.M,
     ), out
+
+
+def test_learner_ceiling_and_fraction() -> None:
+    bench = load_bench_train()
+    # 8 updates of 50 ms per 800 env steps: the learner alone could run 2,000 env steps/s.
+    r = bench.Result("qmix_mlp", None, steps=8000, wall_s=10.0, updates=80, update_ms=[40.0, 50.0, 60.0])
+    r.sample_steps, r.sample_wall_s = 15000, 10.0
+    assert r.updates_per_step == pytest.approx(0.01)
+    assert r.learner_ceiling == pytest.approx(2000.0)
+    assert r.fraction == pytest.approx(800.0 / 1500.0)  # the sampler (1,500) is the slower side
+
+
+def test_set_overrides_are_yaml_scalars() -> None:
+    bench = load_bench_train()
+    args = bench.parse_args(["--env", "tag", "--set", "lr=1e-3", "num_updates_per_iteration=8", "double_q=false"])
+    assert args.env == "tag"
+    assert args.overrides == {"lr": 1e-3, "num_updates_per_iteration": 8, "double_q": False}
+    assert isinstance(args.overrides["lr"], float)
 
 
 def test_summary_reports_medians_and_ff_overhead_per_repeat() -> None:
@@ -87,7 +124,10 @@ def test_summary_reports_medians_and_ff_overhead_per_repeat() -> None:
     assert "EntityDropout itself: 3.0% of the runner's sample time" in text
 
 
-@pytest.mark.parametrize("argv", [["--repeats", "0"], ["--seconds", "0"], ["--methods", "qmix_gru"]])
+@pytest.mark.parametrize(
+    "argv",
+    [["--repeats", "0"], ["--seconds", "0"], ["--methods", "qmix_gru"], ["--env", "pong"], ["--set", "lr"]],
+)
 def test_bad_arguments_are_refused(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit):
         load_bench_train().parse_args(argv)
