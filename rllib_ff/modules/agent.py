@@ -156,10 +156,16 @@ class _AttentionEncoder(nn.Module):
             tail = rows[..., -self.relative :]
             rel = (tail - tail[..., :1, :]) * mask.unsqueeze(-1)
             rows = torch.cat([rows, rel], dim=-1)
-        rows = rows.reshape(-1, rows.shape[-1])
+        rows = rows.reshape(-1, n_rows, rows.shape[-1])
         ignore = ~mask.reshape(-1, n_rows)
         # The own row always counts as present (also guards all-padding learner rows against NaN).
         ignore[:, 0] = False
+        # Rows no query attends (slots beyond the domain's entities; in-domain MPEv2 Spread
+        # attends 8 of 14) are dropped: they would get softmax weight exactly 0 everywhere.
+        cols = torch.nonzero(~ignore.all(0)).squeeze(1)
+        if len(cols) < n_rows:
+            rows, ignore, n_rows = rows.index_select(1, cols), ignore.index_select(1, cols), len(cols)
+        rows = rows.reshape(-1, rows.shape[-1])
         # Tokens of the attended rows only (in-domain MPEv2: under half of them): an ignored row
         # gets softmax weight exactly 0, so its token (0 here) changes neither output nor gradient.
         kept = torch.nonzero(~ignore.reshape(-1)).squeeze(1)
