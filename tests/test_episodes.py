@@ -554,3 +554,31 @@ def test_replay_stores_used_slots_only():
     assert (batch[EpisodeCols.OBS_ENTITIES][i, :, 0] == 1.0).all() and not batch[EpisodeCols.OBS_ENTITIES][
         i, :, 1:
     ].any()
+
+
+def test_replay_stores_unmasked_entity_rows_only():
+    """Rows masked in every observation and state are dropped on add and come back as zeros."""
+    ep = fake_episode(3, 1.0, n=2)
+    rng = np.random.default_rng(0)
+    ep[EpisodeCols.OBS_ENTITIES] = rng.normal(size=ep[EpisodeCols.OBS_ENTITIES].shape).astype(np.float32)
+    ep[EpisodeCols.STATE] = rng.normal(size=ep[EpisodeCols.STATE].shape).astype(np.float32)
+    ep[EpisodeCols.OBS_ENTITY_MASK][:, :, 1:] = 0
+    ep[EpisodeCols.OBS_ENTITY_MASK][2, 1, E - 1] = 1  # seen once: kept
+    ep[EpisodeCols.STATE_MASK][:, 1:] = 0
+    kept = [0, E - 1]
+    buf = EpisodeReplayBuffer(2, seed=0)
+    buf.add([ep])
+    (stored,) = buf._episodes
+    assert stored[EpisodeCols.OBS_ENTITIES].shape[2] == stored[EpisodeCols.STATE].shape[1] == len(kept)
+    batch = buf.sample(1)
+    for key in (EpisodeCols.OBS_ENTITIES, EpisodeCols.STATE):
+        full = batch[key][0]
+        assert full.shape == ep[key].shape, key
+        np.testing.assert_array_equal(full[..., kept, :], ep[key][..., kept, :], err_msg=key)
+        assert not np.delete(full, kept, axis=-2).any(), key
+    for key in (EpisodeCols.OBS_ENTITY_MASK, EpisodeCols.STATE_MASK):
+        np.testing.assert_array_equal(batch[key][0], ep[key], err_msg=key)
+    # A snapshot of the compacted replay restores the same batches.
+    other = EpisodeReplayBuffer(2, seed=5)
+    other.set_state(pickle.loads(pickle.dumps(buf.get_state())))
+    np.testing.assert_array_equal(other.sample(1)[EpisodeCols.OBS_ENTITIES], batch[EpisodeCols.OBS_ENTITIES])
