@@ -119,6 +119,13 @@ def peak_rss_mib() -> float:
 
 
 # ---------------------------------------------------------------------- run on the env runner
+def torch_threads(runner: Any = None) -> int:
+    """``torch.get_num_threads()`` in the calling process (the driver's learner, or an env runner)."""
+    import torch
+
+    return torch.get_num_threads()
+
+
 def runner_peak_rss_mib(runner: Any) -> float:
     import resource as _resource
 
@@ -257,6 +264,7 @@ class Result:
     episodes_per_sample: int = 0
     update_ms: list[float] = field(default_factory=list)
     full_replay_driver_rss_mib: float = 0.0
+    threads: tuple[int, int] = (0, 0)  # torch threads: driver (learner), env runner
     overlap: Any = None
     build_s: float = 0.0
     warmup_iters: int = 0
@@ -476,6 +484,7 @@ def bench_method(
         if not timed_conversion:
             res.runner_s.pop(R_CONVERT, None)
         res.runner_rss_e2e_mib = on_runner(algo, runner_peak_rss_mib)
+        res.threads = (torch_threads(), on_runner(algo, torch_threads))
         # Sampling only: the same env runner, module and weights; no learning (first call not counted).
         on_runner(algo, lambda r: runner_sample_only(r, episodes))
         while res.sample_calls == 0 or res.sample_wall_s < seconds:
@@ -551,6 +560,7 @@ def report_method(r: Result, log: Callable) -> None:
         f"total {r.driver_rss_mib + r.runner_rss_mib:,.0f} MiB"
     )
     log(f"  env runner peak RSS after the end-to-end window (before sampling-only): {r.runner_rss_e2e_mib:,.0f} MiB")
+    log(f"threads {m}: torch.get_num_threads() driver (learner) {r.threads[0]}, env runner {r.threads[1]}")
     full = r.replay_mib / max(r.replay_episodes, 1) * r.replay_capacity
     if r.full_replay_driver_rss_mib:
         log(

@@ -58,6 +58,8 @@ def test_bench_train_prints_throughput_sampling_and_memory(capsys: pytest.Captur
     assert float(m.group(1)) > 0 and int(m.group(2)) == updates
     assert float(m.group(3)) == pytest.approx(1e3 * updates / steps, abs=0.01)
     assert re.search(r"^ratio end-to-end / sampling-only qmix_mlp: \d+\.\d\d$", out, re.M), out
+    # One torch thread per process on 2 CPUs: the learner and the runner do not oversubscribe.
+    assert "threads qmix_mlp: torch.get_num_threads() driver (learner) 1, env runner 1" in out, out
     assert re.search(r"^fraction of min\(sampling-only, learner ceiling\) reached qmix_mlp: \d+\.\d\d$", out, re.M)
     assert re.search(
         rf"^memory qmix_mlp: driver peak RSS {num} MiB, env runner peak RSS {num} MiB, total {num} MiB$", out, re.M

@@ -239,6 +239,15 @@ def test_agent_shapes_and_runner_forward(backbone: str) -> None:
     assert torch.equal(
         module.forward_inference({Columns.OBS: obs, Columns.STATE_IN: {HIDDEN_STATE: h}})[Columns.ACTIONS], greedy
     )
+    # QMIX's runners drop RLlib's time-rank piece: obs [B, ...] give actions [B], the same ones.
+    flat = {k: v[:, 0] for k, v in obs.items()}
+    for fwd in (module.forward_inference, module.forward_exploration):
+        res = fwd({Columns.OBS: flat, Columns.STATE_IN: {HIDDEN_STATE: h}})
+        assert res[Columns.ACTIONS].shape == (4,) and res[Columns.STATE_OUT][HIDDEN_STATE].shape == (4, HIDDEN)
+    assert torch.equal(
+        module.forward_inference({Columns.OBS: flat, Columns.STATE_IN: {HIDDEN_STATE: h}})[Columns.ACTIONS],
+        greedy[:, 0],
+    )
 
 
 @pytest.mark.parametrize("backbone", ["mlp", "attention"])

@@ -269,3 +269,25 @@ def test_env_ids_survive_ray_shutdown(ray_session) -> None:
     assert ray.is_initialized()
     ray.shutdown()
     base().validate()
+
+
+@pytest.mark.parametrize("ff", [False, True])
+def test_runner_pipeline_has_no_time_rank_piece_and_samples(ff: bool) -> None:
+    """The env runner acts on obs without a time axis (no AddTimeDimToBatchAndZeroPad) and its
+    actions reach the env as scalars."""
+    from ray.rllib.env.multi_agent_env_runner import MultiAgentEnvRunner
+
+    cfg = QMIXConfig().environment(ENV).env_runners(num_env_runners=0, num_envs_per_env_runner=2)
+    cfg = cfg.training(hidden_dim=8).flicker_fusion(enabled=ff)
+    cfg.validate()
+    runner = MultiAgentEnvRunner(config=cfg)
+    try:
+        names = [type(c).__name__ for c in runner._env_to_module.connectors]
+        assert "AddTimeDimToBatchAndZeroPad" not in names and "AddStatesFromEpisodesToBatch" in names
+        assert ("EntityDropout" in names) == ff
+        runner.module[AGENT_MODULE].epsilon = 0.5
+        (ep, *_) = runner.sample(num_episodes=2)
+        acts = np.asarray(next(iter(ep.agent_episodes.values())).get_actions())
+        assert acts.ndim == 1 and len(acts) > 0
+    finally:
+        runner.stop()

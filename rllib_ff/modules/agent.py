@@ -54,7 +54,9 @@ Batches
   ``STATE_IN`` ``{HIDDEN_STATE: [B, H]}``; returns ``{Columns.ACTIONS: [B, 1] int64,
   Columns.STATE_OUT: {HIDDEN_STATE: [B, H]}}``. The actions keep the time axis because RLlib's
   default module-to-env piece ``RemoveSingleTsTimeRankFromBatch`` squeezes axis 0 of every
-  per-agent item of a stateful module (all columns except ``STATE_OUT``).
+  per-agent item of a stateful module (all columns except ``STATE_OUT``). Obs without a time
+  axis (``[B, ...]``: QMIX's env runners, which skip RLlib's ``AddTimeDimToBatchAndZeroPad``)
+  give actions ``[B]``.
 
 Exploration is epsilon-greedy with ``self.epsilon``, a plain float attribute (not a buffer,
 so RLlib's weight sync never overwrites it); set it from the algorithm's schedule.
@@ -342,17 +344,26 @@ class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI
         return {QF_PREDS: self._unroll_packed(self.nets, obs, batch_sizes)}
 
     # ------------------------------------------------------------------ forward passes
+    def _act_q(self, batch: dict[str, Any]) -> tuple[dict[str, Any], bool]:
+        """``compute_q_values`` for acting; obs without a time axis (``[B, ...]``) get one of 1."""
+        obs = batch[Columns.OBS]
+        squeeze = obs[Keys.ENTITIES].dim() == 3
+        if squeeze:
+            batch = {**batch, Columns.OBS: {k: v.unsqueeze(1) for k, v in obs.items()}}
+        return self.compute_q_values(batch), squeeze
+
     @override(TorchRLModule)
     def _forward_inference(self, batch: dict[str, Any], **kwargs: Any) -> dict[str, Any]:
         with torch.no_grad():
-            out = self.compute_q_values(batch)
-        return {Columns.ACTIONS: out[QF_PREDS].argmax(dim=-1), Columns.STATE_OUT: out[Columns.STATE_OUT]}
+            out, squeeze = self._act_q(batch)
+        actions = out[QF_PREDS].argmax(dim=-1)
+        return {Columns.ACTIONS: actions[:, 0] if squeeze else actions, Columns.STATE_OUT: out[Columns.STATE_OUT]}
 
     @override(TorchRLModule)
     def _forward_exploration(self, batch: dict[str, Any], **kwargs: Any) -> dict[str, Any]:
         with torch.no_grad():
-            out = self.compute_q_values(batch)
-            q = out[QF_PREDS]
+            out, squeeze = self._act_q(batch)
+            q = out[QF_PREDS][:, 0] if squeeze else out[QF_PREDS]
             actions = q.argmax(dim=-1)
             eps = float(self.epsilon)
             if eps > 0.0:

@@ -204,6 +204,11 @@ class QMIXConfig(AlgorithmConfig):
     @override(AlgorithmConfig)
     def build_env_to_module_connector(self, *args: Any, **kwargs: Any) -> Any:
         pipeline = super().build_env_to_module_connector(*args, **kwargs)
+        # The agent module acts on one step without a time axis: RLlib's time-rank piece (a
+        # per-agent, per-column np.expand_dims, ~15% of the runner's step under a profiler)
+        # and its inverse on the way out (which then finds nothing to remove) are not needed.
+        if any(type(c).__name__ == "AddTimeDimToBatchAndZeroPad" for c in pipeline.connectors):
+            pipeline.remove("AddTimeDimToBatchAndZeroPad")
         layout = self.ff_layout()
         if layout is not None:
             from rllib_ff.connectors import EntityDropout
