@@ -1,7 +1,8 @@
 """The shared QMIX agent network as an RLlib (new API stack) ``TorchRLModule``.
 
 One :class:`QMIXAgentModule` is shared by all agents (parameter sharing). It reads the
-entity-observation dict of the env <-> algorithm contract (``mpev2.core``, DESIGN.md) and
+entity-observation dict of the env <-> algorithm contract (``mpev2.core``: ``entities``,
+``entity_type``, ``entity_mask``, ``last_action``; ``state`` is never read here) and
 outputs one Q-value per discrete action, through a GRU cell that carries the agent's memory.
 
 ``model_config`` keys

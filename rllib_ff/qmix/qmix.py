@@ -87,7 +87,7 @@ def piecewise_linear(schedule: Sequence[Sequence[float]], t: float) -> float:
 
 
 class QMIXConfig(AlgorithmConfig):
-    """Configuration of :class:`QMIX` (defaults: SPEC.md section 6, the paper's appendix)."""
+    """Configuration of :class:`QMIX` (defaults: the FlickerFusion paper's appendix and its reference configs)."""
 
     def __init__(self, algo_class: type | None = None) -> None:
         super().__init__(algo_class=algo_class or QMIX)

@@ -1,4 +1,4 @@
-"""Torch QMIX learner: GRU unroll over all agent slots, monotonic mixing, double-Q TD(0).
+"""Torch QMIX learner: packed GRU unroll over the agents' present steps, monotonic mixing, double-Q TD(0).
 
 Batch (numpy, from the replay; B episodes, T steps, N agent slots, E entity rows, F features,
 A actions): observations ``[B, T+1, N, ...]``, ``actions [B, T, N]``, ``reward [B, T]``,
@@ -10,6 +10,11 @@ Loss: ``Q_tot(t) = mix(Q_a(tau_t, u_t) for active a, s_t)``;
 with ``u* = argmax Q_a(tau_{t+1})`` of the live network when ``double_q`` (else argmax of the
 target); squared TD error averaged over filled steps with at least one active agent. An agent
 appearing at t starts from a fresh GRU state; absent agents contribute nothing.
+
+Work: only the slots up to the last one present in the batch are unrolled and mixed, and of
+those only the steps an agent is present (each (episode, slot) span packed from its entry
+step, longest first); the update is GEMM-bound on CPU, so skipping absent steps (a third of
+an in-domain MPEv2 batch) is what saves time.
 """
 
 from __future__ import annotations
