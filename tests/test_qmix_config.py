@@ -402,3 +402,25 @@ def test_nan_negative_and_wrong_types_name_the_field(kwargs: dict, field: str, w
 def test_replay_smaller_than_a_batch_is_refused() -> None:
     cfg = base().training(replay_buffer_config={"capacity": 4}, train_batch_size=8)
     check_raises(cfg, "capacity']=4", "train_batch_size=8", "no update")
+
+
+@pytest.mark.parametrize("ff", [False, True])
+def test_runner_pipeline_has_no_time_rank_piece_and_samples(ff: bool) -> None:
+    """The env runner acts on obs without a time axis (no AddTimeDimToBatchAndZeroPad) and its
+    actions reach the env as scalars."""
+    from ray.rllib.env.multi_agent_env_runner import MultiAgentEnvRunner
+
+    cfg = QMIXConfig().environment(ENV).env_runners(num_env_runners=0, num_envs_per_env_runner=2)
+    cfg = cfg.training(rnn_input_dim=8, rnn_hidden_dim=8).flicker_fusion(enabled=ff)
+    cfg.validate()
+    runner = MultiAgentEnvRunner(config=cfg)
+    try:
+        names = [type(c).__name__ for c in runner._env_to_module.connectors]
+        assert "AddTimeDimToBatchAndZeroPad" not in names and "AddStatesFromEpisodesToBatch" in names
+        assert ("EntityDropout" in names) == ff
+        runner.module[AGENT_MODULE].epsilon = 0.5
+        (ep, *_) = runner.sample(num_episodes=2)
+        acts = np.asarray(next(iter(ep.agent_episodes.values())).get_actions())
+        assert acts.ndim == 1 and len(acts) > 0
+    finally:
+        runner.stop()

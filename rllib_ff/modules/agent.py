@@ -38,8 +38,9 @@ Networks
   Linear(A)``.
 - ``attention``: ``token = Linear(F + k, attn_embed_dim) -> ReLU -> Linear(attn_embed_dim,
   attn_embed_dim)`` per entity row (the row, plus its last ``k = relative_features`` columns minus
-  the own row's); one multi-head attention layer in which the agent's own token (row 0) queries
-  all rows (rows with ``entity_mask == 0`` get no weight; row 0 always counts as present); then
+  the own row's; computed for attended rows only); one multi-head attention layer in which the
+  agent's own token (row 0) queries all rows (rows with ``entity_mask == 0`` get no weight; row 0
+  always counts as present); then
   ``concat(attention output, own token, last_action) -> Linear(rnn_input_dim) -> ReLU -> GRUCell(
   rnn_hidden_dim) -> Linear(A)``. No parameter depends on ``E``, so one module runs with any
   number of entities.
@@ -53,11 +54,20 @@ Batches
   (a newly appearing agent starts fresh). Returns ``{QF_PREDS: [B, T, A],
   Columns.STATE_OUT: {HIDDEN_STATE: [B, H]}}``. The per-row encoding runs batched over all
   ``T``; only the GRU is unrolled step by step.
+- ``compute_q_values_packed(obs, batch_sizes, target=...)`` (the learner): sequences that all
+  start from the initial (zero) state, in ``torch.nn.utils.rnn.PackedSequence`` order (no time
+  axis: obs entries ``[M, ...]``; first step 0 of every sequence, longest first, then step 1 of
+  the ``batch_sizes[1]`` sequences still running, ...). Returns ``QF_PREDS [M, A]``. Nothing is
+  computed for steps outside a sequence, and at step ``t`` the GRU runs on the ``batch_sizes[t]``
+  sequences that last that long, so a learner that packs only the steps agents are present
+  skips the absent ones (a third of the GRU work in in-domain MPEv2 batches).
 - ``forward_inference`` / ``forward_exploration`` (env runners): obs ``[B, 1, ...]`` and
   ``STATE_IN`` ``{HIDDEN_STATE: [B, H]}``; returns ``{Columns.ACTIONS: [B, 1] int64,
   Columns.STATE_OUT: {HIDDEN_STATE: [B, H]}}``. The actions keep the time axis because RLlib's
   default module-to-env piece ``RemoveSingleTsTimeRankFromBatch`` squeezes axis 0 of every
-  per-agent item of a stateful module (all columns except ``STATE_OUT``).
+  per-agent item of a stateful module (all columns except ``STATE_OUT``). Obs without a time
+  axis (``[B, ...]``: QMIX's env runners, which skip RLlib's ``AddTimeDimToBatchAndZeroPad``)
+  give actions ``[B]``.
 
 Exploration is epsilon-greedy with ``self.epsilon``, a plain float attribute (not a buffer,
 so RLlib's weight sync never overwrites it); set it from the algorithm's schedule.
@@ -162,11 +172,22 @@ class _AttentionEncoder(nn.Module):
             tail = rows[..., -self.relative :]
             rel = (tail - tail[..., :1, :]) * mask.unsqueeze(-1)
             rows = torch.cat([rows, rel], dim=-1)
-        tokens = self.token(rows)  # [..., E, H]
-        tokens = tokens.reshape(-1, n_rows, tokens.shape[-1])
+        rows = rows.reshape(-1, n_rows, rows.shape[-1])
         ignore = ~mask.reshape(-1, n_rows)
         # The own row always counts as present (also guards all-padding learner rows against NaN).
         ignore[:, 0] = False
+        # Rows no query attends (slots beyond the domain's entities; in-domain MPEv2 Spread
+        # attends 8 of 14) are dropped: they would get softmax weight exactly 0 everywhere.
+        cols = torch.nonzero(~ignore.all(0)).squeeze(1)
+        if len(cols) < n_rows:
+            rows, ignore, n_rows = rows.index_select(1, cols), ignore.index_select(1, cols), len(cols)
+        rows = rows.reshape(-1, rows.shape[-1])
+        # Tokens of the attended rows only (in-domain MPEv2: under half of them): an ignored row
+        # gets softmax weight exactly 0, so its token (0 here) changes neither output nor gradient.
+        kept = torch.nonzero(~ignore.reshape(-1)).squeeze(1)
+        kept_tokens = self.token(rows.index_select(0, kept))
+        tokens = kept_tokens.new_zeros(rows.shape[0], kept_tokens.shape[-1]).index_copy(0, kept, kept_tokens)
+        tokens = tokens.reshape(-1, n_rows, tokens.shape[-1])
         own = tokens[:, 0]
         att = self._own_query_attention(own, tokens, ignore)
         x = torch.cat([att, own, last_action.reshape(-1, last_action.shape[-1])], dim=-1)
@@ -314,23 +335,63 @@ class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI
         q = nets["head"](torch.stack(hs, dim=1))  # [B, T, A]
         return {QF_PREDS: q, Columns.STATE_OUT: {HIDDEN_STATE: h}}
 
+    def _unroll_packed(
+        self, nets: nn.ModuleDict, obs: Mapping[str, torch.Tensor], batch_sizes: Sequence[int]
+    ) -> torch.Tensor:
+        x = nets["encoder"](obs[Keys.ENTITIES].float(), obs[Keys.ENTITY_MASK] != 0, obs[Keys.LAST_ACTION].float())
+        if x.shape[0] != sum(batch_sizes):
+            raise ValueError(f"packed obs have {x.shape[0]} rows, batch_sizes sum to {sum(batch_sizes)}")
+        gru = nets["gru"]
+        h = x.new_zeros(batch_sizes[0] if batch_sizes else 0, self.hidden_dim)
+        hs = []
+        # split, not slicing: one backward cat instead of a zero-filled [M, H] per step.
+        for xi, bs in zip(x.split(list(batch_sizes)), batch_sizes, strict=True):
+            h = gru(xi, h[:bs])
+            hs.append(h)
+        return nets["head"](torch.cat(hs) if hs else x.new_zeros(0, self.hidden_dim))
+
     # ------------------------------------------------------------------ QNetAPI
     @override(QNetAPI)
     def compute_q_values(self, batch: dict[str, Any]) -> dict[str, Any]:
         return self._unroll(self.nets, batch)
 
+    def compute_q_values_packed(
+        self, obs: Mapping[str, torch.Tensor], batch_sizes: Sequence[int], *, target: bool = False
+    ) -> dict[str, torch.Tensor]:
+        """Q-values ``{QF_PREDS: [M, A]}`` of packed sequences (see the module docstring).
+
+        Args:
+            obs: ``entities [M, E, F]``, ``entity_mask [M, E]``, ``last_action [M, A]``.
+            batch_sizes: sequences still running at each step (non-increasing, summing to ``M``).
+            target: use the target networks (no gradient).
+        """
+        if target:
+            nets = self._require_targets()
+            with torch.no_grad():
+                return {QF_PREDS: self._unroll_packed(nets, obs, batch_sizes)}
+        return {QF_PREDS: self._unroll_packed(self.nets, obs, batch_sizes)}
+
     # ------------------------------------------------------------------ forward passes
+    def _act_q(self, batch: dict[str, Any]) -> tuple[dict[str, Any], bool]:
+        """``compute_q_values`` for acting; obs without a time axis (``[B, ...]``) get one of 1."""
+        obs = batch[Columns.OBS]
+        squeeze = obs[Keys.ENTITIES].dim() == 3
+        if squeeze:
+            batch = {**batch, Columns.OBS: {k: v.unsqueeze(1) for k, v in obs.items()}}
+        return self.compute_q_values(batch), squeeze
+
     @override(TorchRLModule)
     def _forward_inference(self, batch: dict[str, Any], **kwargs: Any) -> dict[str, Any]:
         with torch.no_grad():
-            out = self.compute_q_values(batch)
-        return {Columns.ACTIONS: out[QF_PREDS].argmax(dim=-1), Columns.STATE_OUT: out[Columns.STATE_OUT]}
+            out, squeeze = self._act_q(batch)
+        actions = out[QF_PREDS].argmax(dim=-1)
+        return {Columns.ACTIONS: actions[:, 0] if squeeze else actions, Columns.STATE_OUT: out[Columns.STATE_OUT]}
 
     @override(TorchRLModule)
     def _forward_exploration(self, batch: dict[str, Any], **kwargs: Any) -> dict[str, Any]:
         with torch.no_grad():
-            out = self.compute_q_values(batch)
-            q = out[QF_PREDS]
+            out, squeeze = self._act_q(batch)
+            q = out[QF_PREDS][:, 0] if squeeze else out[QF_PREDS]
             actions = q.argmax(dim=-1)
             eps = float(self.epsilon)
             if eps > 0.0:
