@@ -61,7 +61,8 @@ EPISODES_PER_SAMPLE = 12
 RESETS_PER_SAMPLE = 16
 STARTS_PER_ENV = ITERATIONS * RESETS_PER_SAMPLE // NUM_ENVS
 TINY_QMIX = {
-    "hidden_dim": 16,
+    "rnn_input_dim": 16,
+    "rnn_hidden_dim": 16,
     "mixing_embed_dim": 8,
     "hypernet_embed_dim": 16,
     "train_batch_size": 4,
