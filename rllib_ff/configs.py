@@ -58,7 +58,9 @@ RUNNER_KEYS = ("num_envs_per_env_runner",)
 #: Key of a method's ``QMIXConfig.flicker_fusion()`` arguments.
 FLICKER_FUSION = "flicker_fusion"
 
-#: REFIL's weight of the imagined loss (``QMIXConfig.refil_lambda``) for the ``refil`` methods.
+#: Key of REFIL's weight of the imagined loss (``QMIXConfig.refil_lambda``; None: REFIL off).
+REFIL_KEY = "refil_lambda"
+#: Its value for the ``refil`` methods.
 REFIL_LAMBDA = 0.5
 
 #: Method name -> QMIXConfig ``training()`` overrides (``flicker_fusion``: ``.flicker_fusion()``).
@@ -76,11 +78,11 @@ METHODS: Mapping[str, Mapping[str, Any]] = MappingProxyType(
         ),
         # REFIL (Iqbal et al. 2021): QMIX-Attention plus the imagined objective, lambda 0.5 (the paper's
         # and the reference configs' value); ff_refil puts FlickerFusion on top (it is a plug-in).
-        "refil": MappingProxyType({"backbone": "attention", "refil_lambda": REFIL_LAMBDA}),
+        "refil": MappingProxyType({"backbone": "attention", REFIL_KEY: REFIL_LAMBDA}),
         "ff_refil": MappingProxyType(
             {
                 "backbone": "attention",
-                "refil_lambda": REFIL_LAMBDA,
+                REFIL_KEY: REFIL_LAMBDA,
                 FLICKER_FUSION: {"enabled": True, "mode": "domain_aware"},
             }
         ),

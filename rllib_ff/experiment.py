@@ -45,7 +45,15 @@ from typing import Any
 import mpev2
 from mpev2.fileio import atomic_file, current_umask
 
-from rllib_ff.configs import FLICKER_FUSION, METHODS, RUNNER_KEYS, check_method, load_defaults, training_overrides
+from rllib_ff.configs import (
+    FLICKER_FUSION,
+    METHODS,
+    REFIL_KEY,
+    RUNNER_KEYS,
+    check_method,
+    load_defaults,
+    training_overrides,
+)
 from rllib_ff.metrics import (
     ENV_STEPS,
     EVAL_RETURN,
@@ -95,6 +103,13 @@ def csv_fields(eval_domains: Sequence[str] = DEFAULT_EVAL_DOMAINS) -> tuple[str,
     return CSV_FIELDS + tuple(c for d in eval_domains for c in domain_columns(d))
 
 
+def _contradiction(field: str, given: Any, method: str, own: Any) -> ValueError:
+    return ValueError(
+        f"override {field}={given!r} contradicts method {method!r}, which sets {own!r}: "
+        f"choose the method instead (allowed: {list(METHODS)})"
+    )
+
+
 def build_config(
     env: str,
     method: str,
@@ -117,10 +132,12 @@ def build_config(
     fixed.update({f"{FLICKER_FUSION}.{k}": (method_ff.get(k), given_ff.get(k)) for k in METHOD_FF_KEYS})
     for field, (own, given) in fixed.items():
         if given is not None and own is not None and given != own:
-            raise ValueError(
-                f"override {field}={given!r} contradicts method {method!r}, which sets {own!r}: "
-                f"choose the method instead (allowed: {list(METHODS)})"
-            )
+            raise _contradiction(field, given, method, own)
+    # REFIL on or off defines the method (refil vs qmix_attention); its weight may be varied.
+    if REFIL_KEY in overrides:
+        own_lam, given_lam = defaults.get(REFIL_KEY), overrides[REFIL_KEY]
+        if (own_lam is None) != (given_lam is None):
+            raise _contradiction(REFIL_KEY, given_lam, method, own_lam)
     # A partial flicker_fusion override refines the method's setting instead of replacing it.
     ff = {**dict(defaults.pop(FLICKER_FUSION, None) or {}), **given_ff}
     values = {**defaults, **overrides}

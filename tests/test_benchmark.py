@@ -179,6 +179,7 @@ def test_iqm_table_pools_episodes_of_all_seeds() -> None:
         ({"eval": {"runs": 3}}, "eval"),
         ({"overrides": {"backbone": "attention"}}, "overrides.backbone"),
         ({"overrides": {"flicker_fusion": {"enabled": True}}}, "overrides.flicker_fusion"),
+        ({"overrides": {"refil_lambda": 0.5}}, "overrides.refil_lambda"),
         ({"overrides": {"learning_rate": 0.1}}, "overrides.learning_rate"),
         ({"overrides": [1]}, "overrides"),
     ],

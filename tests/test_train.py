@@ -99,6 +99,8 @@ def test_partial_flicker_fusion_override_merges_into_the_method() -> None:
         ("qmix_mlp", {"flicker_fusion": {"enabled": True}}, "flicker_fusion.enabled"),
         ("ff_mlp", {"flicker_fusion": {"mode": "uniform"}}, "flicker_fusion.mode"),
         ("ff_mlp", {"flicker_fusion": {"enabled": False}}, "flicker_fusion.enabled"),
+        ("qmix_attention", {"refil_lambda": 0.5}, "refil_lambda"),
+        ("refil", {"refil_lambda": None}, "refil_lambda"),
     ],
 )
 def test_override_contradicting_the_method_is_refused(method: str, overrides: dict, field: str) -> None:
@@ -106,6 +108,11 @@ def test_override_contradicting_the_method_is_refused(method: str, overrides: di
         build_config("spread", method, overrides=overrides)
     with pytest.raises(ValueError, match="must be a mapping"):
         build_config("spread", "ff_mlp", overrides={"flicker_fusion": "on"})
+
+
+def test_refil_weight_may_be_varied_within_refil() -> None:
+    assert build_config("spread", "ff_refil", overrides={"refil_lambda": 0.25}).refil_lambda == 0.25
+    assert build_config("spread", "qmix_attention", overrides={"refil_lambda": None}).refil_lambda is None
 
 
 def test_contradicting_set_fails_before_ray(train: ModuleType, capsys: pytest.CaptureFixture[str], tmp_path) -> None:

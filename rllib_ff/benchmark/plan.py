@@ -17,7 +17,16 @@ from typing import Any
 import mpev2
 import yaml
 
-from rllib_ff.configs import BUDGET_KEYS, FLICKER_FUSION, METHODS, check_budget, is_int, load_defaults, settable_keys
+from rllib_ff.configs import (
+    BUDGET_KEYS,
+    FLICKER_FUSION,
+    METHODS,
+    REFIL_KEY,
+    check_budget,
+    is_int,
+    load_defaults,
+    settable_keys,
+)
 
 #: The two OOD benchmarks of each env, in table order, and their column labels.
 OOD_DOMAINS = ("ood1", "ood2")
@@ -30,7 +39,7 @@ EVAL_KEYS = ("episodes", "seed")
 DEFAULT_EVAL = {"episodes": 15, "seed": 50_000}
 BUDGET_FROM_DEFAULTS = "defaults"
 #: Override keys that would make two methods the same (they define the methods).
-METHOD_KEYS = ("backbone", FLICKER_FUSION)
+METHOD_KEYS = ("backbone", FLICKER_FUSION, REFIL_KEY)
 NAME_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
 
 RUNS_DIR = "runs"
