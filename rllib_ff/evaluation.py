@@ -8,6 +8,10 @@ state fresh when it appears, all present agents in one forward pass per step). R
 *team* returns (the env's ``team_return`` info, one shared reward per step; the paper's metric),
 not sums over agents.
 
+``evaluate_random`` plays the uniform-random team on exactly those episodes and
+``paired_difference`` compares two evaluations episode by episode (mean, standard error, wins):
+the check that a trained team beats random.
+
 A team trained with FlickerFusion is evaluated through the dropout of the spec its checkpoint
 carries (its ``mode``: domain-aware by default), in the evaluated domain; no parameters are added
 in any domain. The checkpoint's training env is checked (another MPEv2 env is refused) and its
@@ -31,7 +35,7 @@ from ray.rllib.core.rl_module.rl_module import RLModule
 from rllib_ff.checkpoints import TrainedAgent, agent_module_path, load_agent_module, load_trained_agent
 from rllib_ff.contract import MPEV2_PREFIX, inspect_env
 from rllib_ff.flicker_fusion import FlickerFusionSpec
-from rllib_ff.rollout import ObsTransform, RecurrentModulePolicy, run_episodes
+from rllib_ff.rollout import ObsTransform, RecurrentModulePolicy, UniformRandomPolicy, run_episodes
 
 #: Env-config keys of a training run that fix the observation shapes, so evaluation keeps them.
 SHAPE_ENV_CONFIG_KEYS = ("max_entities",)
@@ -156,6 +160,49 @@ def evaluate(
     return EvalResult(env, domain, seed, returns, n_params=count_parameters(agent.module))
 
 
+def evaluate_random(
+    checkpoint: str | os.PathLike | TrainedAgent, env: str, domain: str, episodes: int = 15, seed: int = 0
+) -> EvalResult:
+    """The uniform-random team (:class:`~rllib_ff.rollout.UniformRandomPolicy`, actions seeded with
+    ``seed``) on exactly the episodes :func:`evaluate` plays for this checkpoint: the same env
+    settings and reset seeds ``seed + i``, so the two results pair episode by episode
+    (:func:`paired_difference`). ``n_params`` is 0."""
+    env_config = evaluation_env_config(_agent(checkpoint), env, domain)
+    e = mpev2.MPEv2Env(env_config)
+    try:
+        returns = run_episodes(UniformRandomPolicy(e.get_action_space, seed=seed), e, episodes=episodes, seed=seed)
+    finally:
+        e.close()
+    return EvalResult(env, domain, seed, returns, n_params=0)
+
+
+@dataclass(frozen=True)
+class PairedDifference:
+    """Episode-by-episode ``a - b`` of two evaluations on the same episodes: the mean difference, its
+    standard error (sample std of the differences / sqrt(n)) and in how many episodes ``a`` did better."""
+
+    mean: float
+    se: float
+    wins: int
+    episodes: int
+
+    def summary(self) -> dict[str, Any]:
+        return {"mean": self.mean, "se": self.se, "wins": self.wins, "episodes": self.episodes}
+
+
+def paired_difference(a: EvalResult, b: EvalResult) -> PairedDifference:
+    """``a - b`` per episode; ``ValueError`` unless both ran the same env, domain, seed and episodes."""
+    same = (a.env, a.domain, a.seed, len(a.returns)) == (b.env, b.domain, b.seed, len(b.returns))
+    if not same:
+        raise ValueError(
+            "paired_difference needs two evaluations of the same episodes (env, domain, seed, episodes); got "
+            f"{(a.env, a.domain, a.seed, len(a.returns))} and {(b.env, b.domain, b.seed, len(b.returns))}"
+        )
+    d = np.asarray(a.returns, dtype=float) - np.asarray(b.returns, dtype=float)
+    se = float(np.std(d, ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")
+    return PairedDifference(float(d.mean()), se, int((d > 0).sum()), len(d))
+
+
 def render_episode(
     checkpoint: str | os.PathLike | TrainedAgent,
     env: str,
@@ -179,13 +226,16 @@ def render_episode(
 __all__ = [
     "SHAPE_ENV_CONFIG_KEYS",
     "EvalResult",
+    "PairedDifference",
     "TrainedAgent",
     "agent_module_path",
     "count_parameters",
     "dropout_spec",
     "evaluate",
+    "evaluate_random",
     "evaluation_env_config",
     "load_agent_module",
     "load_trained_agent",
+    "paired_difference",
     "render_episode",
 ]

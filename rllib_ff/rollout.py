@@ -17,7 +17,8 @@ when it has one (per-episode state); ``policy.act(agent_ids, stacked)`` returns 
 agent. A :class:`Policy` is anything with ``start_episode()`` and ``act()``:
 :class:`RecurrentModulePolicy` drives a stateful RLModule whose ``forward_inference`` returns
 greedy ``Columns.ACTIONS`` (QMIX's agent module: every agent's GRU state starts fresh when it
-appears); the PPO baseline has its own flat-observation policy.
+appears); the PPO baseline has its own flat-observation policy; :class:`UniformRandomPolicy` is
+the uniform-random team every trained team should beat (its own generator, seeded once per call).
 
 With ``frames`` (a list), ``env.render()`` is appended after the reset and after every step.
 """
@@ -77,6 +78,26 @@ class RecurrentModulePolicy:
         return out[Columns.ACTIONS].reshape(len(agent_ids)).tolist()
 
 
+class UniformRandomPolicy:
+    """Every agent takes a uniformly random action of its ``Discrete`` action space each step.
+
+    ``action_space(agent_id)`` gives that space (e.g. ``env.get_action_space``); the actions come
+    from ``numpy.random.default_rng(seed)``, made once, so the same ``seed`` and episodes give the
+    same actions.
+    """
+
+    def __init__(self, action_space: Callable[[Any], Any], *, seed: int) -> None:
+        self.action_space = action_space
+        self.rng = np.random.default_rng(seed)
+
+    def start_episode(self) -> None:
+        pass  # no memory
+
+    def act(self, agent_ids: Sequence[Any], obs: Mapping[str, np.ndarray]) -> list[int]:
+        sizes = [int(self.action_space(a).n) for a in agent_ids]
+        return [int(self.rng.integers(n)) for n in sizes]
+
+
 def run_episodes(
     policy: Policy,
     env: Any,
@@ -123,4 +144,4 @@ def run_episodes(
     return returns
 
 
-__all__ = ["TEAM_RETURN", "ObsTransform", "Policy", "RecurrentModulePolicy", "run_episodes"]
+__all__ = ["TEAM_RETURN", "ObsTransform", "Policy", "RecurrentModulePolicy", "UniformRandomPolicy", "run_episodes"]

@@ -13,11 +13,15 @@ FlickerFusion-MLP ``N_train`` rows per type, so their counts differ). ``--dropou
 entity dropout in front of the agent network for analysis: ``none``, ``domain_aware`` /
 ``uniform`` (that evaluation rule in each domain, for any checkpoint), ``train`` (FlickerFusion's
 training draw, counts per episode from the cap table) or ``train_step`` (the paper's Algorithm 1
-text: a fresh count every step)::
+text: a fresh count every step). ``--vs-random`` also plays the uniform-random team on the same
+episodes (same env settings and reset seeds, actions seeded with ``--seed``) and prints, per domain,
+the paired difference team - random (mean +- standard error over episodes, and in how many episodes
+the team did better); the JSON then holds ``"random"`` and ``"vs_random"`` per domain::
 
     {"checkpoint": ..., "env": ..., "episodes": ..., "seed": ..., "dropout": ...,
      "results": {<domain>: {"team_return_mean": ..., "team_return_std": ..., "team_return_min": ...,
-                            "team_return_max": ..., "episodes": ..., "team_returns": [...], ...}}}
+                            "team_return_max": ..., "episodes": ..., "team_returns": [...], ...,
+                            ["random": {...same keys...}, "vs_random": {"mean", "se", "wins", "episodes"}]}}}
 """
 
 from __future__ import annotations
@@ -34,7 +38,14 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import mpev2
 
 from rllib_ff.cli import non_negative_int, positive_int
-from rllib_ff.evaluation import EvalResult, evaluate, load_trained_agent
+from rllib_ff.evaluation import (
+    EvalResult,
+    PairedDifference,
+    evaluate,
+    evaluate_random,
+    load_trained_agent,
+    paired_difference,
+)
 from rllib_ff.experiment import atomic_write_text
 
 HEADER = ("domain", "team return mean +- std", "min", "max", "episodes", "parameters")
@@ -89,6 +100,15 @@ def format_table(results: list[EvalResult]) -> str:
     return "\n".join(lines)
 
 
+def format_vs_random(results: list[EvalResult], diffs: list[PairedDifference]) -> str:
+    """One line per domain: team - random, paired over the same episodes."""
+    lines = ["team - uniform-random team, paired over the same episodes (mean +- SE, episodes better):"]
+    lines += [
+        f"  {r.domain}: {d.mean:+.2f} +- {d.se:.2f}, better in {d.wins} of {d.episodes}" for r, d in zip(results, diffs)
+    ]
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", required=True, help="algorithm checkpoint directory (e.g. <run>/checkpoint)")
@@ -111,6 +131,11 @@ def main(argv: list[str] | None = None) -> int:
         "checkpoint; train = FlickerFusion's training draw (per-episode counts); train_step = the paper's "
         "Algorithm 1 text (a fresh count every step), for analysis",
     )
+    p.add_argument(
+        "--vs-random",
+        action="store_true",
+        help="also play the uniform-random team on the same episodes and print the paired difference",
+    )
     args = p.parse_args(argv)
     try:  # every piece evaluation needs, read once before any episode runs
         agent = load_trained_agent(args.checkpoint)
@@ -126,11 +151,19 @@ def main(argv: list[str] | None = None) -> int:
             )
             for d in args.domains
         ]
+        randoms = [
+            evaluate_random(agent, args.env, d, episodes=args.episodes, seed=args.seed)
+            for d in args.domains
+            if args.vs_random
+        ]
     except (FileNotFoundError, ValueError) as e:
         p.error(f"--checkpoint: {e}")
     dropout = "" if args.dropout == "auto" else f", dropout {args.dropout}"
     print(f"{args.env}: greedy team return over {args.episodes} episodes per domain (seed {args.seed}{dropout})")
     print(format_table(results))
+    diffs = [paired_difference(r, b) for r, b in zip(results, randoms)]
+    if diffs:
+        print(format_vs_random(results, diffs))
     if args.out is not None:
         data = {
             "checkpoint": str(Path(args.checkpoint).resolve()),
@@ -140,6 +173,8 @@ def main(argv: list[str] | None = None) -> int:
             "dropout": args.dropout,
             "results": {r.domain: r.summary() for r in results},
         }
+        for r, b, d in zip(results, randoms, diffs):
+            data["results"][r.domain].update(random=b.summary(), vs_random=d.summary())
         atomic_write_text(Path(args.out), json.dumps(data, indent=2) + "\n")
         print(f"wrote {args.out}")
     return 0

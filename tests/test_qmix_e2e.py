@@ -387,6 +387,25 @@ def test_evaluate_script_writes_json(
         assert f"{summary['team_return_mean']:.2f} +- {summary['team_return_std']:.2f}" in table, domain
 
 
+@pytest.mark.slow
+def test_evaluate_script_vs_random(spread_run: dict[str, Any], evaluate_script: Any, tmp_path: Path) -> None:
+    """``--vs-random``: the random team on the same episodes, and the paired difference from both."""
+    out = tmp_path / "r.json"
+    argv = ["--checkpoint", str(spread_run["path"]), "--env", SPREAD, "--domains", "in_domain,ood1"]
+    argv += ["--episodes", str(EVAL_EPISODES), "--seed", str(EVAL_SEED), "--out", str(out), "--vs-random"]
+    assert evaluate_script.main(argv) == 0
+    data = json.loads(out.read_text())
+    assert data["results"]["in_domain"]["team_returns"] == spread_run["returns"]  # the team's own, unchanged
+    for domain, summary in data["results"].items():
+        rand = rllib_ff.evaluation.evaluate_random(
+            spread_run["path"], SPREAD, domain, episodes=EVAL_EPISODES, seed=EVAL_SEED
+        )
+        assert summary["random"]["team_returns"] == rand.returns  # reproducible from the seed
+        diffs = np.subtract(summary["team_returns"], rand.returns)
+        assert summary["vs_random"]["mean"] == pytest.approx(diffs.mean())
+        assert summary["vs_random"]["wins"] == int((diffs > 0).sum())
+
+
 @pytest.mark.parametrize(
     "domains, words",
     [("in_domain,ood3", ["'ood3'", "in_domain,ood1,ood2"]), ("ood1,ood1", ["twice"]), (",", ["no domain"])],
