@@ -47,6 +47,18 @@ repeat the first one's, as would a restore sharing that generation and origin). 
 algorithms (e.g. RLlib's PPO) restore the local runner's generation by themselves; call
 :func:`sync_reset_seeds` after restoring them to move remote runners on too.
 
+Agent order
+-----------
+RLlib's ``MultiAgentEpisode`` returns the agents to act (and those that stepped, and all its
+agents) as Python ``set`` objects, and its connector pieces build the module's batch by
+iterating them. A set of string agent ids iterates in an order that depends on the process's
+hash seed (``PYTHONHASHSEED``, random per process), so the batch row of each agent, and with it
+which epsilon-greedy and dropout draw each agent gets, changed from one process to the next:
+two runs with the same ``config.seed`` diverged. This runner's episodes
+(:class:`AgentOrderEpisode`) return the same agents as insertion-ordered set views instead (the
+order the env reports its observations in), so a seeded run's rows, draws and hence episodes are
+the same in every process.
+
 Per-step cost
 -------------
 RLlib's runner logs six metric values per agent at every env step of every sub-env
@@ -63,12 +75,13 @@ PPO baseline set it by default). It needs a multi-agent config, like RLlib's run
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable, Collection
+from collections.abc import Callable, Collection, KeysView
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from ray.rllib.env.multi_agent_env_runner import MultiAgentEnvRunner
+from ray.rllib.env.multi_agent_episode import MultiAgentEpisode
 from ray.rllib.utils.annotations import override
 from ray.rllib.utils.metrics import (
     ENV_RUNNER_RESULTS,
@@ -156,6 +169,35 @@ class _SampledCounts:
         self.__init__()
 
 
+class AgentOrderEpisode(MultiAgentEpisode):
+    """A ``MultiAgentEpisode`` whose agent sets iterate in the env's order, not the hash seed's.
+
+    The same agents as RLlib's ``set`` results, as ``dict`` key views: these are ``Set`` objects (``in``,
+    ``len``, ``-``, ``&``, ``|``) that iterate in insertion order (see "Agent order" in the module
+    docstring)."""
+
+    __slots__ = ()  # RLlib's episode has slots; the same layout lets a runner re-class its episodes
+
+    @override(MultiAgentEpisode)
+    def get_agents_to_act(self) -> KeysView:
+        return dict.fromkeys(a for a in self.get_observations(-1) if not self.agent_episodes[a].is_done).keys()
+
+    @override(MultiAgentEpisode)
+    def get_agents_that_stepped(self) -> KeysView:
+        return dict.fromkeys(self.get_observations(-1)).keys()
+
+    @property
+    @override(MultiAgentEpisode)
+    def agent_ids(self) -> KeysView:
+        return dict.fromkeys(self.agent_episodes).keys()
+
+    @override(MultiAgentEpisode)
+    def cut(self, len_lookback_buffer: int = 0) -> AgentOrderEpisode:
+        successor = super().cut(len_lookback_buffer=len_lookback_buffer)
+        successor.__class__ = AgentOrderEpisode  # RLlib builds the successor as a plain MultiAgentEpisode
+        return successor
+
+
 class FreshEpisodeEnvRunner(MultiAgentEnvRunner):
     """``MultiAgentEnvRunner`` that seeds every sub-env reset afresh (see the module docstring)."""
 
@@ -189,6 +231,12 @@ class FreshEpisodeEnvRunner(MultiAgentEnvRunner):
             module = episode.module_for(aid)
             counts.modules[module] = counts.modules.get(module, 0) + 1
         return num_steps
+
+    @override(MultiAgentEnvRunner)
+    def _new_episode(self, env_index: int, episodes: list | None = None) -> None:
+        super()._new_episode(env_index, episodes)
+        ongoing = episodes if episodes is not None else self._ongoing_episodes
+        ongoing[env_index].__class__ = AgentOrderEpisode  # same state, ordered agent sets
 
     def _reseed_connectors(self) -> None:
         """Restart every random env-to-module piece's stream for this runner and generation."""

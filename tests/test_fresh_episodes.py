@@ -390,3 +390,71 @@ def test_sampled_step_counts_are_rllibs(ray_session: None) -> None:
         assert min(ours["num_agent_steps_sampled"].values()) < NUM_ENVS * 200  # late entries counted as such
     finally:
         algo.stop()
+
+
+# ------------------------------------------------------------------ agent order (hash seed)
+#: Samples exploring episodes (epsilon 0.5, FlickerFusion on) on a local runner; prints a digest
+#: of every agent's actions. Run under two PYTHONHASHSEEDs: RLlib's set-ordered batches gave each
+#: agent other random draws in each process (verified: 1 and 2 gave different digests before
+#: AgentOrderEpisode).
+ORDER_PROBE = """
+import hashlib
+import numpy as np
+from rllib_ff.env_runner import FreshEpisodeEnvRunner
+from rllib_ff.experiment import build_config
+cfg = build_config("spread", "ff_mlp", seed=3, num_env_runners=0, overrides={"num_envs_per_env_runner": 2})
+runner = FreshEpisodeEnvRunner(config=cfg)
+runner.module["agent"].epsilon = 0.5
+h = hashlib.sha256()
+for ep in runner.sample(num_episodes=2, explore=True):
+    assert type(ep).__name__ == "AgentOrderEpisode", type(ep)
+    for aid in sorted(ep.agent_ids):
+        h.update(aid.encode())
+        h.update(np.asarray(ep.agent_episodes[aid].get_actions()).tobytes())
+print(h.hexdigest())
+"""
+
+
+@pytest.mark.slow
+def test_seeded_sampling_does_not_depend_on_the_hash_seed() -> None:
+    import subprocess
+
+    digests = set()
+    for hash_seed in ("1", "2"):
+        env = {**os.environ, "PYTHONHASHSEED": hash_seed, "OMP_NUM_THREADS": "1"}
+        done = subprocess.run(
+            [sys.executable, "-c", ORDER_PROBE], env=env, capture_output=True, text=True, timeout=300, check=False
+        )
+        assert done.returncode == 0, done.stderr[-3000:]
+        digests.add(done.stdout.strip().splitlines()[-1])
+    assert len(digests) == 1, digests
+
+
+def test_agent_order_episode_sets_are_rllibs_in_env_order() -> None:
+    from ray.rllib.env.multi_agent_episode import MultiAgentEpisode
+
+    from rllib_ff.env_runner import AgentOrderEpisode
+
+    ids = [f"agent_{i}" for i in (3, 0, 2, 1)]
+    space = gym.spaces.Discrete(2)
+    ep = MultiAgentEpisode(
+        observation_space=dict.fromkeys(ids, space),
+        action_space=dict.fromkeys(ids, space),
+        agent_to_module_mapping_fn=lambda aid, episode: "agent",
+    )
+    ep.__class__ = AgentOrderEpisode
+    ep.add_env_reset(observations=dict.fromkeys(ids, 0), infos={})
+    acts = dict.fromkeys(ids, 1)
+    ep.add_env_step(
+        observations=dict.fromkeys(ids[:3], 1),
+        actions=acts,
+        rewards=dict.fromkeys(ids, 0.0),
+        terminateds={ids[1]: True},
+    )
+    rllib = MultiAgentEpisode
+    for name in ("get_agents_to_act", "get_agents_that_stepped"):
+        ours, theirs = getattr(ep, name)(), getattr(rllib, name)(ep)
+        assert ours == theirs and isinstance(theirs, set)
+        assert list(ours) == [a for a in ids[:3] if a in theirs]  # the env's order
+    assert ep.agent_ids == rllib.agent_ids.fget(ep) and list(ep.agent_ids) == ids
+    assert ep.get_agents_to_act() - {ids[0]} == set(ids[2:3])  # still a Set
