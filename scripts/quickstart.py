@@ -95,7 +95,7 @@ def budget_note(env: str, steps: int, final_epsilon: dict[str, float]) -> str:
         f"\nNote: {steps} env steps is {100 * steps / full:.0f}% of the {full}-step budget the defaults are "
         f"tuned for, and exploration is still high at the end (epsilon: {eps}). This checks that training and "
         "zero-shot OOD evaluation run; it is too small to show FlickerFusion's effect. For that see "
-        f"{EVIDENCE_DIR}/ (plans/evidence.yaml: Spread and Tag, 1M env steps, 3 seeds per method)."
+        f"{EVIDENCE_DIR}/table.md (plans/evidence.yaml: Spread and Tag, 1M env steps, 3 seeds per method)."
     )
 
 

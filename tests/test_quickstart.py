@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 from conftest import load_script
@@ -27,3 +28,13 @@ def test_quickstart_tiny_budget(tmp_path, capsys):
         assert im.n_frames == 101
     with pytest.raises(SystemExit):
         mod.main(["--methods", "nope"])
+
+
+def test_quickstart_points_at_a_committed_evidence_table() -> None:
+    mod = load_script("quickstart")
+    root = Path(__file__).resolve().parents[1]
+    note = mod.budget_note("spread", 150_000, {"ff_mlp": 0.73})
+    target = next(w for w in note.split() if w.startswith(mod.EVIDENCE_DIR))
+    table = root / target
+    assert table.is_file(), table
+    assert "ff_mlp against qmix_mlp" in table.read_text()
