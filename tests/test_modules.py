@@ -578,3 +578,55 @@ def test_qmixer_on_the_first_slots_equals_padded(activation: str) -> None:
         torch.testing.assert_close(p1[k], p2[k], rtol=1e-6, atol=1e-6)
     with pytest.raises(ValueError, match="agents"):
         mixer(torch.randn(2, 5, 8), state)
+
+
+# ---------------------------------------------------------------------- packed GRU (learner unroll)
+def _step_gru(x: torch.Tensor, batch_sizes: list[int], cell: torch.nn.GRUCell) -> torch.Tensor:
+    """The definition: ``cell`` stepped through the packed rows, autograd doing the backward."""
+    copies = x.shape[0]
+    h = x.new_zeros(copies, batch_sizes[0], cell.hidden_size)
+    outs = []
+    for xi, bs in zip(x.split(batch_sizes, dim=1), batch_sizes, strict=True):
+        h = cell(xi.reshape(copies * bs, -1), h[:, :bs].reshape(copies * bs, -1)).reshape(copies, bs, -1)
+        outs.append(h)
+    return torch.cat(outs, dim=1)
+
+
+@pytest.mark.parametrize("copies", [1, 3])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_packed_gru_equals_the_stepped_cell(copies: int, dtype: torch.dtype) -> None:
+    from rllib_ff.modules.packed_gru import packed_gru
+
+    torch.manual_seed(0)
+    cell = torch.nn.GRUCell(7, 5).to(dtype)
+    batch_sizes = [6, 6, 5, 3, 3, 1]  # sequences of lengths 6, 5, 5, 3, 3, 2 (longest first)
+    x = torch.randn(copies, sum(batch_sizes), 7, dtype=dtype, requires_grad=True)
+    weight = torch.randn(copies, sum(batch_sizes), 5, dtype=dtype)  # a loss that reads every output
+    grads = []
+    outs = []
+    for fn in (_step_gru, packed_gru):
+        x.grad = None
+        cell.zero_grad()
+        out = fn(x, batch_sizes, cell)
+        (out * weight).sum().backward()
+        outs.append(out.detach())
+        grads.append([x.grad.clone()] + [p.grad.clone() for p in cell.parameters()])
+    tol = {"rtol": 1e-12, "atol": 1e-12} if dtype == torch.float64 else {"rtol": 1e-5, "atol": 1e-6}
+    torch.testing.assert_close(outs[1], outs[0], **tol)
+    for got, want in zip(grads[1], grads[0], strict=True):
+        torch.testing.assert_close(got, want, **tol)
+
+
+def test_packed_gru_gradcheck_and_edges() -> None:
+    from rllib_ff.modules.packed_gru import packed_gru
+
+    torch.manual_seed(1)
+    cell = torch.nn.GRUCell(3, 2).double()
+    x = torch.randn(2, 6, 3, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x: packed_gru(x, [3, 2, 1], cell), (x,))
+    empty = packed_gru(torch.zeros(1, 0, 3, dtype=torch.float64), [], cell)
+    assert empty.shape == (1, 0, 2)
+    with pytest.raises(ValueError, match="batch_sizes sum"):
+        packed_gru(x, [3, 2], cell)
+    with torch.no_grad():  # the target network's use: no graph, same numbers
+        torch.testing.assert_close(packed_gru(x, [3, 2, 1], cell), _step_gru(x, [3, 2, 1], cell))
