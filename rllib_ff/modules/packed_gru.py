@@ -42,69 +42,70 @@ class _PackedGRU(torch.autograd.Function):
     def forward(  # type: ignore[override]
         ctx: Any, gi: torch.Tensor, w_hh: torch.Tensor, b_hh: torch.Tensor, batch_sizes: Sequence[int]
     ) -> torch.Tensor:
-        copies, _, three_h = gi.shape
+        copies, m, three_h = gi.shape
         hid = three_h // 3
-        # Per-step results are kept in lists and concatenated once: no preallocated buffers, which
-        # RLlib's seeding (torch.use_deterministic_algorithms) would have torch.empty NaN-fill first.
-        outs, h_prevs, rzs, ns, gh_ns = [], [], [], [], []
+        out = gi.new_empty(copies, m, hid)
+        h_prev = gi.new_empty(copies, m, hid)  # the state each step started from
+        gates = gi.new_empty(copies, m, three_h)  # r, z, n after their activations
+        gh_n = gi.new_empty(copies, m, hid)  # W_hn h + b_hn (r multiplies it)
         h = gi.new_zeros(copies, batch_sizes[0] if batch_sizes else 0, hid)
         w_t = w_hh.t()
-        w_b = w_t.expand(copies, *w_t.shape)
-        for gi_t in gi.split(list(batch_sizes), dim=1):
-            bs = gi_t.shape[1]
+        off = 0
+        for bs in batch_sizes:
+            rows = slice(off, off + bs)
             hp = h[:, :bs]
-            gh = torch.baddbmm(b_hh, hp, w_b)
-            rz = torch.sigmoid(gi_t[..., : 2 * hid] + gh[..., : 2 * hid])
-            r, z = rz[..., :hid], rz[..., hid:]
-            gh_n = gh[..., 2 * hid :]
-            n = torch.tanh(torch.addcmul(gi_t[..., 2 * hid :], r, gh_n))
+            h_prev[:, rows] = hp
+            gh = (
+                torch.baddbmm(b_hh, hp, w_t.expand(copies, *w_t.shape))
+                if copies > 1
+                else torch.addmm(b_hh, hp[0], w_t).unsqueeze(0)
+            )
+            g = gates[:, rows]
+            gi_t = gi[:, rows]
+            torch.sigmoid(gi_t[..., : 2 * hid] + gh[..., : 2 * hid], out=g[..., : 2 * hid])
+            r, z, n = g[..., :hid], g[..., hid : 2 * hid], g[..., 2 * hid :]
+            gh_n[:, rows] = gh[..., 2 * hid :]
+            torch.tanh(torch.addcmul(gi_t[..., 2 * hid :], r, gh[..., 2 * hid :]), out=n)
             h = torch.lerp(n, hp, z)  # n + z * (h_prev - n)
-            outs.append(h)
-            h_prevs.append(hp)
-            rzs.append(rz)
-            ns.append(n)
-            gh_ns.append(gh_n)
-
-        def cat(xs: list[torch.Tensor], width: int) -> torch.Tensor:
-            return torch.cat(xs, dim=1) if xs else gi.new_zeros(copies, 0, width)
-
-        ctx.save_for_backward(w_hh, cat(h_prevs, hid), cat(rzs, 2 * hid), cat(ns, hid), cat(gh_ns, hid))
+            out[:, rows] = h
+            off += bs
+        ctx.save_for_backward(w_hh, h_prev, gates, gh_n)
         ctx.batch_sizes = list(batch_sizes)
-        return cat(outs, hid)
+        return out
 
     @staticmethod
     def backward(ctx: Any, d_out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, None]:  # type: ignore[override]
-        w_hh, h_prev, rz, n_all, gh_n_all = ctx.saved_tensors
+        w_hh, h_prev, gates, gh_n = ctx.saved_tensors
         batch_sizes = ctx.batch_sizes
         copies, m, hid = d_out.shape
-        d_gis, d_ghs = [], []  # per step, last step first
+        d_gi = d_out.new_empty(copies, m, 3 * hid)  # d(gi): the gate pre-activations' gradients
+        d_gh = d_out.new_empty(copies, m, 3 * hid)  # d(gh)
         carry = d_out.new_zeros(copies, 0, hid)  # d h' of the next step, for its first rows
         off = m
         for bs in reversed(batch_sizes):
             off -= bs
             rows = slice(off, off + bs)
-            dh = d_out[:, rows]
-            if carry.shape[1]:
-                dh = dh.clone()
-                dh[:, : carry.shape[1]] += carry
-            r, z = rz[:, rows, :hid], rz[:, rows, hid:]
-            n, hp = n_all[:, rows], h_prev[:, rows]
-            # h' = n + z (h - n);  n = tanh(a_n), a_n = gi_n + r * gh_n
-            d_an = dh * (1 - z) * (1 - n * n)
-            # r = sigmoid(a_r): d a_r = d_an * gh_n * r (1 - r); z: d a_z = dh (h - n) z (1 - z)
-            d_ar = d_an * gh_n_all[:, rows] * r * (1 - r)
-            d_az = dh * (hp - n) * z * (1 - z)
-            d_gis.append(torch.cat((d_ar, d_az, d_an), dim=-1))
-            d_gh = torch.cat((d_ar, d_az, d_an * r), dim=-1)
-            d_ghs.append(d_gh)
-            carry = torch.matmul(d_gh, w_hh).addcmul_(dh, z)  # d h_prev
-        if not d_gis:
-            zero = d_out.new_zeros(copies, 0, 3 * hid)
-            return zero, torch.zeros_like(w_hh), w_hh.new_zeros(3 * hid), None
-        d_gi = torch.cat(d_gis[::-1], dim=1)
-        flat = torch.cat(d_ghs[::-1], dim=1).reshape(copies * m, 3 * hid)
+            dh = d_out[:, rows].clone()
+            dh[:, : carry.shape[1]] += carry
+            g = gates[:, rows]
+            r, z, n = g[..., :hid], g[..., hid : 2 * hid], g[..., 2 * hid :]
+            hp = h_prev[:, rows]
+            dgi, dgh = d_gi[:, rows], d_gh[:, rows]
+            # h' = n + z (h - n)
+            d_n = dh * (1 - z)
+            # n = tanh(a_n), a_n = gi_n + r * gh_n
+            d_an = d_n * (1 - n * n)
+            dgi[..., 2 * hid :] = d_an
+            dgh[..., 2 * hid :] = d_an * r
+            # r = sigmoid(a_r): d a_r = d_an * gh_n * r (1 - r); z likewise with d z = dh (h - n)
+            dgi[..., :hid] = d_an * gh_n[:, rows] * r * (1 - r)
+            dgi[..., hid : 2 * hid] = dh * (hp - n) * z * (1 - z)
+            dgh[..., : 2 * hid] = dgi[..., : 2 * hid]
+            carry = torch.matmul(dgh, w_hh).addcmul_(dh, z)  # d h_prev
+        flat = d_gh.reshape(copies * m, 3 * hid)
         d_w_hh = flat.t() @ h_prev.reshape(copies * m, hid)
-        return d_gi, d_w_hh, flat.sum(0), None
+        d_b_hh = flat.sum(0)
+        return d_gi, d_w_hh, d_b_hh, None
 
 
 def packed_gru(x: torch.Tensor, batch_sizes: Sequence[int], cell: nn.GRUCell) -> torch.Tensor:
