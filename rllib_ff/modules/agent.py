@@ -63,9 +63,7 @@ Batches
   the ``batch_sizes[1]`` sequences still running, ...). Returns ``QF_PREDS [M, A]``. Nothing is
   computed for steps outside a sequence, and at step ``t`` the GRU runs on the ``batch_sizes[t]``
   sequences that last that long, so a learner that packs only the steps agents are present
-  skips the absent ones (a third of the GRU work in in-domain MPEv2 batches). The GRU cell's
-  parameters are stepped by :func:`rllib_ff.modules.packed_gru.packed_gru` (a hand-written backward:
-  the cell's numbers without autograd's per-step overhead).
+  skips the absent ones (a third of the GRU work in in-domain MPEv2 batches).
 - ``compute_q_values_imagined_packed(obs, batch_sizes, in_group)`` (REFIL's learner, attention
   only): packed like the above, plus ``in_group [M, E]`` bool (the row's entity shares the agent's
   random group). Returns ``{QF_PREDS, QF_PREDS_IN, QF_PREDS_OUT}``, each ``[M, A]``: the full view
@@ -116,7 +114,6 @@ from ray.rllib.utils.typing import NetworkType
 from torch import nn
 
 from rllib_ff.contract import check_n_train
-from rllib_ff.modules.packed_gru import packed_gru
 
 __all__ = [
     "BACKBONES",
@@ -408,9 +405,14 @@ class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI
         if x.shape[0] != copies * m:
             raise ValueError(f"packed obs have {x.shape[0]} rows, {copies} x batch_sizes sum to {copies * m}")
         x = x.reshape(copies, m, x.shape[-1])
-        # The GRU cell's own parameters, stepped with a hand-written backward (rllib_ff.modules.packed_gru):
-        # the same numbers as stepping the cell, without autograd's per-step small-op overhead.
-        return nets["head"](packed_gru(x, batch_sizes, nets["gru"]))
+        gru = nets["gru"]
+        h = x.new_zeros(copies, batch_sizes[0] if batch_sizes else 0, self.hidden_dim)
+        hs = []
+        # split, not slicing: one backward cat instead of a zero-filled [M, H] per step.
+        for xi, bs in zip(x.split(list(batch_sizes), dim=1), batch_sizes, strict=True):
+            h = gru(xi.reshape(copies * bs, -1), h[:, :bs].reshape(copies * bs, -1)).reshape(copies, bs, -1)
+            hs.append(h)
+        return nets["head"](torch.cat(hs, dim=1) if hs else x.new_zeros(copies, 0, self.hidden_dim))
 
     # ------------------------------------------------------------------ QNetAPI
     @override(QNetAPI)
