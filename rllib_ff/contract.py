@@ -128,7 +128,8 @@ def check_spaces(obs_space: Any, action_space: Any, *, where: str = "env") -> No
         )
 
 
-def _unwrap(env: Any) -> Any:
+def unwrap_env(env: Any) -> Any:
+    """The single env behind ``env``: the first sub-env of an env runner's vector env, unwrapped."""
     if hasattr(env, "envs"):  # a vectorised multi-agent env on an EnvRunner
         env = env.envs[0]
     return getattr(env, "unwrapped", env)
@@ -136,7 +137,7 @@ def _unwrap(env: Any) -> Any:
 
 def inspect_env(env: Any, *, n_train: Mapping[str, int] | Sequence[int] | None = None) -> EnvInfo:
     """Check ``env`` against the contract and read its :class:`EnvInfo` (resets it once)."""
-    env = _unwrap(env)
+    env = unwrap_env(env)
     agent_ids = tuple(getattr(env, "possible_agents", ()) or ())
     if not agent_ids:
         raise ValueError("env: `possible_agents` must list every agent id that can ever appear")
@@ -188,7 +189,7 @@ def per_type(value: Mapping[str, Any] | Sequence[Any], names: Sequence[str], *, 
 
 def env_intra_max(env: Any, names: Sequence[str]) -> tuple[int, ...]:
     """The env's ``intra_max`` attribute in type order (0 for every type when it has none)."""
-    env = _unwrap(env)
+    env = unwrap_env(env)
     value = getattr(env, "intra_max", None)
     if value is None:
         return (0,) * len(names)
@@ -280,4 +281,5 @@ __all__ = [
     "make_env",
     "per_type",
     "resolve_n_train",
+    "unwrap_env",
 ]

@@ -35,7 +35,7 @@ from rllib_ff.connectors.entity_dropout import (
     EntityDropout,
     EntityDropoutTransform,
 )
-from rllib_ff.contract import EnvInfo, check_n_train, env_intra_max, resolve_n_train
+from rllib_ff.contract import EnvInfo, check_n_train, env_intra_max, resolve_n_train, unwrap_env
 
 #: Where the spec is stored in the agent module's ``model_config`` (None: no FlickerFusion).
 MODEL_CONFIG_KEY = "flicker_fusion"
@@ -130,16 +130,26 @@ class FlickerFusionSpec:
             intra_max=intra_max,
         )
 
-    def connector(self, *, seed: int | None) -> EntityDropout:
-        """The env-to-module piece of training (and evaluation) env runners."""
+    def connector(self, env: Any = None, *, seed: int | None, type_names: Sequence[str] | None = None) -> EntityDropout:
+        """The env-to-module piece of training (and evaluation) env runners, for the runner's
+        ``env`` (its domain's ``intra_max``, by ``type_names``, which the "without DA" evaluation
+        rule needs; no env: 0)."""
         return EntityDropout(
             type_caps=self.type_caps,
             n_train=self.n_train,
             mode=self.mode,
             train_draw=self.train_draw,
             count_caps=self.count_caps,
+            intra_max=self._intra_max(env, type_names),
             seed=seed,
         )
+
+    def _intra_max(self, env: Any, type_names: Sequence[str] | None) -> tuple[int, ...] | None:
+        if env is None:
+            return None
+        names = type_names or getattr(unwrap_env(env), "entity_type_names", None)
+        names = names or tuple(f"type_{l}" for l in range(len(self.type_caps)))
+        return env_intra_max(env, names)
 
     def obs_transform(
         self,
@@ -155,11 +165,7 @@ class FlickerFusionSpec:
         ``explore=False``: the evaluation rule of ``mode`` (default the spec's); True: the training
         draw ``train_draw`` (default the spec's), e.g. to look at a team under training conditions.
         """
-        intra = None
-        if env is not None:
-            names = type_names or getattr(getattr(env, "unwrapped", env), "entity_type_names", None)
-            names = names or tuple(f"type_{l}" for l in range(len(self.type_caps)))
-            intra = env_intra_max(env, names)
+        intra = self._intra_max(env, type_names)
         layout = self.layout(intra_max=intra, mode=mode or self.mode, train_draw=train_draw or self.train_draw)
         return EntityDropoutTransform(layout, explore=explore)
 

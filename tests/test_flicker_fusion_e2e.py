@@ -106,3 +106,22 @@ def test_reference_draw_on_a_real_env_runner():
                 full_view.append(bool(np.all(present == visible)))
         assert all(len(v) == 1 for v in by_composition.values()), by_composition
     assert np.mean(full_view) < 0.5, full_view
+
+
+@pytest.mark.parametrize("domain", ["in_domain", "ood1", "ood2"])
+def test_runner_connector_takes_its_envs_intra_max(domain: str) -> None:
+    """The EntityDropout piece an env runner builds reads intra_max from that runner's env (its
+    domain), which the "without DA" evaluation rule's count range needs; a regression left it at 0."""
+    from ray.rllib.env.multi_agent_env_runner import MultiAgentEnvRunner
+
+    from rllib_ff.connectors import EntityDropout, mpev2_intra_max
+
+    cfg = build_config("spread", "ff_mlp_noda", seed=0, overrides=TINY, num_env_runners=0)
+    cfg.environment(env_config={**cfg.env_config, "domain": domain})
+    runner = MultiAgentEnvRunner(config=cfg)
+    try:
+        (piece,) = [c for c in runner._env_to_module.connectors if isinstance(c, EntityDropout)]
+        assert list(piece._layout.intra_max) == mpev2_intra_max("spread", domain)
+        assert domain == "in_domain" or any(mpev2_intra_max("spread", domain))  # the check has teeth
+    finally:
+        runner.stop()

@@ -181,7 +181,7 @@ def make_ff_flatten_connector(
 ) -> list[Any]:
     """EntityDropout of FlickerFusion's ``spec`` (:meth:`FlickerFusionSpec.to_dict`), then
     :class:`FlattenEntityObs`."""
-    return [FlickerFusionSpec.from_dict(spec).connector(seed=seed), FlattenEntityObs()]
+    return [FlickerFusionSpec.from_dict(spec).connector(env, seed=seed), FlattenEntityObs()]
 
 
 def map_to_shared(agent_id: Any, episode: Any = None, **kwargs: Any) -> str:

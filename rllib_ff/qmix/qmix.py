@@ -293,7 +293,9 @@ class QMIXConfig(AlgorithmConfig):
         if spec is not None:
             # First in the pipeline: it rewrites the episode's latest observation, which the
             # default pieces then batch (so replay holds exactly the dropped view).
-            pipeline.prepend(spec.connector(seed=self.seed))
+            # The runner's env gives its domain's intra_max (the "without DA" evaluation rule's range).
+            env = kwargs.get("env", args[0] if args else None)
+            pipeline.prepend(spec.connector(env, seed=self.seed, type_names=self.env_info().type_names))
         return pipeline
 
     def _add_flicker_fusion_env_config(self) -> None:
