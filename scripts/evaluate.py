@@ -151,11 +151,11 @@ def main(argv: list[str] | None = None) -> int:
             )
             for d in args.domains
         ]
-        randoms = [
-            evaluate_random(agent, args.env, d, episodes=args.episodes, seed=args.seed)
-            for d in args.domains
+        randoms = (
+            [evaluate_random(agent, args.env, d, episodes=args.episodes, seed=args.seed) for d in args.domains]
             if args.vs_random
-        ]
+            else []
+        )
     except (FileNotFoundError, ValueError) as e:
         p.error(f"--checkpoint: {e}")
     dropout = "" if args.dropout == "auto" else f", dropout {args.dropout}"

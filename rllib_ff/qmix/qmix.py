@@ -282,8 +282,8 @@ class QMIXConfig(AlgorithmConfig):
         return None if spec is None else spec.obs_transform(env, type_names=self.env_info().type_names)
 
     @override(AlgorithmConfig)
-    def build_env_to_module_connector(self, *args: Any, **kwargs: Any) -> Any:
-        pipeline = super().build_env_to_module_connector(*args, **kwargs)
+    def build_env_to_module_connector(self, env: Any = None, spaces: Any = None, device: Any = None) -> Any:
+        pipeline = super().build_env_to_module_connector(env=env, spaces=spaces, device=device)
         # The agent module acts on one step without a time axis: RLlib's time-rank piece (a
         # per-agent, per-column np.expand_dims, ~15% of the runner's step under a profiler)
         # and its inverse on the way out (which then finds nothing to remove) are not needed.
@@ -294,7 +294,6 @@ class QMIXConfig(AlgorithmConfig):
             # First in the pipeline: it rewrites the episode's latest observation, which the
             # default pieces then batch (so replay holds exactly the dropped view).
             # The runner's env gives its domain's intra_max (the "without DA" evaluation rule's range).
-            env = kwargs.get("env", args[0] if args else None)
             pipeline.prepend(spec.connector(env, seed=self.seed, type_names=self.env_info().type_names))
         return pipeline
 
