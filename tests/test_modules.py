@@ -460,22 +460,69 @@ def test_plain_mlp_reads_every_capacity_slot() -> None:
         assert torch.equal(q_values(plain, changed), q_values(plain, obs_absent)), row
 
 
-def test_own_query_attention_equals_multihead_attention():
-    """The folded single-query attention gives nn.MultiheadAttention's result and per-head weights
-    with its parameters."""
+def reference_encoder(enc: Any, ent: torch.Tensor, mask: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
+    """The attention encoder as its docstring states it, with plain torch modules: every row (plus
+    its last ``relative`` columns minus the own row's) through ``enc.token``, the own token
+    querying all tokens through ``nn.MultiheadAttention`` (absent rows masked, the own row
+    always present), then ``fc``."""
+    e = ent.shape[-2]
+    rows = ent * mask.unsqueeze(-1)
+    if enc.relative:
+        tail = rows[..., -enc.relative :]
+        rows = torch.cat([rows, (tail - tail[..., :1, :]) * mask.unsqueeze(-1)], dim=-1)
+    tokens = enc.token(rows).reshape(-1, e, enc.attn.embed_dim)
+    ignore = ~mask.reshape(-1, e)
+    ignore[:, 0] = False
+    att, _ = enc.attn(tokens[:, :1], tokens, tokens, key_padding_mask=ignore, need_weights=False)
+    x = torch.cat([att[:, 0], tokens[:, 0], last.reshape(-1, last.shape[-1])], dim=-1)
+    return torch.relu(enc.fc(x)).reshape(*ent.shape[:-2], -1)
+
+
+def outputs_and_grads(enc: Any, fn: Any, *args: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """``fn(*args)`` and the gradients of ``enc``'s parameters of a fixed linear function of it."""
+    enc.zero_grad()
+    out = fn(*args)
+    (out * torch.linspace(-1, 1, out.numel()).reshape(out.shape)).sum().backward()
+    return out.detach(), {k: p.grad.clone() for k, p in enc.named_parameters()}
+
+
+@pytest.mark.parametrize("relative", [0, 4])
+def test_attention_encoder_equals_its_plain_reference(relative: int) -> None:
+    """The folded encoder (per row only the token's hidden layer, its second Linear and the key and
+    value projections folded into the query, the bias inside the matmul, its own attention
+    backward) gives the output and the gradient of every parameter of the plain reference."""
     from rllib_ff.modules.agent import _AttentionEncoder
 
     torch.manual_seed(0)
-    enc = _AttentionEncoder(6, 5, 32, 32, 4)
-    tokens = torch.randn(10, 14, 32)
-    ignore = torch.rand(10, 14) > 0.5
+    enc = _AttentionEncoder(6, 5, 32, 16, 4, relative)
+    ent = torch.randn(2, 3, 14, 6)
+    mask = torch.rand(2, 3, 14) > 0.5
+    mask[..., 12:] = False  # rows no query attends
+    mask[0, 0, 0] = False  # a padding row: the own row still counts
+    last = torch.randn(2, 3, 5)
+    out, grads = outputs_and_grads(enc, enc, ent, mask, last)
+    ref, ref_grads = outputs_and_grads(enc, functools.partial(reference_encoder, enc), ent, mask, last)
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-6)
+    for k in grads:
+        torch.testing.assert_close(grads[k], ref_grads[k], rtol=1e-5, atol=1e-6)
+
+
+def test_attend_one_query_gradients() -> None:
+    """The single-query attention's hand-written backward passes torch's gradcheck; its weights are
+    not differentiable, 0 on ignored rows, and its context is softmax(u . rows * scale) @ rows."""
+    from rllib_ff.modules.agent import _AttendOneQuery
+
+    torch.manual_seed(0)
+    u = torch.randn(5, 2, 3, dtype=torch.float64, requires_grad=True)
+    rows = torch.randn(5, 4, 3, dtype=torch.float64, requires_grad=True)
+    ignore = torch.rand(5, 4) > 0.5
     ignore[:, 0] = False
-    ref, ref_w = enc.attn(
-        tokens[:, :1], tokens, tokens, key_padding_mask=ignore, need_weights=True, average_attn_weights=False
-    )
-    out, weights = enc._own_query_attention(tokens[:, 0], tokens, ignore)
-    torch.testing.assert_close(out, ref[:, 0], rtol=1e-5, atol=1e-6)
-    torch.testing.assert_close(weights, ref_w[:, :, 0], rtol=1e-5, atol=1e-6)  # [M, heads, rows]
+    torch.autograd.gradcheck(lambda a, b: _AttendOneQuery.apply(a, b, ignore, 0.7)[0], (u, rows))
+    context, weights = _AttendOneQuery.apply(u, rows, ignore, 0.7)
+    assert not weights.requires_grad
+    assert (weights[ignore.unsqueeze(1).expand_as(weights)] == 0).all()
+    scores = (u @ rows.transpose(1, 2) * 0.7).masked_fill(ignore[:, None], float("-inf"))
+    torch.testing.assert_close(context, torch.softmax(scores, -1) @ rows)
 
 
 def test_recorded_attention_weights_are_the_forward_pass_weights() -> None:
@@ -498,21 +545,23 @@ def test_recorded_attention_weights_are_the_forward_pass_weights() -> None:
 
 
 def test_attention_relative_features_feed_rows_relative_to_self() -> None:
-    """Tokens see each row plus its last k columns minus the own row's; masked rows get none."""
+    """Tokens see each row plus its last k columns minus the own row's (the reference builds them
+    so, and the encoder matches it); junk in absent rows never reaches the output; the number of
+    parameters does not depend on the number of rows."""
     from rllib_ff.modules.agent import _AttentionEncoder
 
     torch.manual_seed(0)
     enc = _AttentionEncoder(6, 5, 16, 16, 4, relative=4)
-    seen = {}
-    enc.token.register_forward_pre_hook(lambda mod, args: seen.setdefault("x", args[0]))
+    assert enc.token[0].in_features == 6 + 4
     ent = torch.randn(3, 14, 6)
     mask = torch.rand(3, 14) > 0.3
     mask[:, 0] = True
-    enc(ent, mask, torch.zeros(3, 5))
-    rows = ent * mask.unsqueeze(-1)
-    expected = torch.cat([rows, (rows[..., 2:] - rows[:, :1, 2:]) * mask.unsqueeze(-1)], dim=-1)
-    # Only the attended rows are tokenised (ignored ones would get softmax weight 0).
-    torch.testing.assert_close(seen["x"], expected[mask])
+    last = torch.zeros(3, 5)
+    out = enc(ent, mask, last)
+    torch.testing.assert_close(out, reference_encoder(enc, ent, mask, last), rtol=1e-5, atol=1e-6)
+    junk = ent.clone()
+    junk[~mask] = float("inf")
+    torch.testing.assert_close(enc(junk, mask, last), out)
     small = build_agent("attention", relative_features=4)
     big = build_agent("attention", max_entities=10, relative_features=4)
     assert sum(p.numel() for p in small.parameters()) == sum(p.numel() for p in big.parameters())
@@ -520,37 +569,20 @@ def test_attention_relative_features_feed_rows_relative_to_self() -> None:
         build_agent("attention", relative_features=99)
 
 
-def test_attention_sparse_tokens_match_dense_reference() -> None:
-    """Tokenising only the attended rows gives the output and gradients of tokenising all rows."""
-    from rllib_ff.modules.agent import _AttentionEncoder
-
-    torch.manual_seed(0)
-    enc = _AttentionEncoder(6, 5, 16, 16, 4, relative=4)
-    ent = torch.randn(2, 3, 14, 6)
-    mask = torch.rand(2, 3, 14) > 0.5
-    mask[0, 0, 0] = False  # a padding row: the own row still counts
-    last = torch.randn(2, 3, 5)
-
-    def dense(ent: torch.Tensor, mask: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
-        rows = ent * mask.unsqueeze(-1)
-        rows = torch.cat([rows, (rows[..., 2:] - rows[..., :1, 2:]) * mask.unsqueeze(-1)], dim=-1)
-        tokens = enc.token(rows).reshape(-1, 14, 16)
-        ignore = ~mask.reshape(-1, 14)
-        ignore[:, 0] = False
-        att, _ = enc._own_query_attention(tokens[:, 0], tokens, ignore)
-        x = torch.cat([att, tokens[:, 0], last.reshape(-1, 5)], dim=-1)
-        return torch.relu(enc.fc(x)).reshape(2, 3, -1)
-
-    outs, grads = [], []
-    for fn in (enc, dense):
-        enc.zero_grad()
-        out = fn(ent, mask, last)
-        (out * torch.linspace(-1, 1, out.numel()).reshape(out.shape)).sum().backward()
-        outs.append(out.detach())
-        grads.append({k: p.grad.clone() for k, p in enc.named_parameters()})
-    torch.testing.assert_close(outs[0], outs[1], rtol=1e-5, atol=1e-6)
-    for k in grads[0]:
-        torch.testing.assert_close(grads[0][k], grads[1][k], rtol=1e-5, atol=1e-6)
+def test_attention_weights_of_unattended_rows_are_zero() -> None:
+    """Rows no query attends are left out of the attention, and the recorded weights still cover
+    every row (0 on the left-out ones)."""
+    module = build_agent("attention")
+    obs = random_obs(module, 2, 3, seed=1)
+    obs[Keys.ENTITY_MASK][..., 5:] = 0
+    module.record_attention(True)
+    q = q_values(module, obs)
+    w = module.attention_weights()
+    assert w is not None and w.shape[-1] == obs[Keys.ENTITIES].shape[-2]
+    assert (w[..., 5:] == 0).all()
+    wider = {k: v.clone() for k, v in obs.items()}
+    wider[Keys.ENTITIES][..., 5:, :] = 123.0  # junk in rows nobody attends
+    torch.testing.assert_close(q_values(module, wider), q)
 
 
 @pytest.mark.parametrize("activation", ["abs", "softmax"])

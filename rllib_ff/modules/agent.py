@@ -46,7 +46,10 @@ Networks
   always counts as present); then
   ``concat(attention output, own token, last_action) -> Linear(rnn_input_dim) -> ReLU -> GRUCell(
   rnn_hidden_dim) -> Linear(A)``. No parameter depends on ``E``, so one module runs with any
-  number of entities.
+  number of entities. Computed so that, per row, only the token MLP's hidden layer is
+  evaluated: its second Linear and the key and value projections are folded into the single
+  query (exact up to float rounding; see ``_AttentionEncoder._own_query_attention``), and rows no
+  query of the batch attends are left out.
 
 Batches
 -------
@@ -195,6 +198,32 @@ class _MLPEncoder(nn.Module):
         return torch.relu(self.fc(x))
 
 
+class _AttendOneQuery(torch.autograd.Function):
+    """``softmax(u . rows^T * scale, ignored rows -inf) @ rows`` per agent-step, one query per head:
+    ``u [M, heads, K]``, ``rows [M, R, K]``, ``ignore [M, R]`` -> ``(context [M, heads, K], weights
+    [M, heads, R])``. The same as autograd through ``bmm``/``softmax``/``bmm``, with a backward that
+    writes the rows' gradient of both uses in one buffer (no ``[M, R, K]`` sum of two). The
+    weights are returned for analysis only (not differentiable)."""
+
+    @staticmethod
+    def forward(ctx: Any, u: torch.Tensor, rows: torch.Tensor, ignore: torch.Tensor, scale: float) -> Any:
+        scores = torch.bmm(u, rows.transpose(1, 2)).mul_(scale)
+        weights = torch.softmax(scores.masked_fill_(ignore[:, None, :], float("-inf")), dim=-1)
+        ctx.save_for_backward(u, rows, weights)
+        ctx.scale = scale
+        ctx.mark_non_differentiable(weights)
+        return torch.bmm(weights, rows), weights
+
+    @staticmethod
+    def backward(ctx: Any, d_context: torch.Tensor, _d_weights: Any) -> Any:
+        u, rows, weights = ctx.saved_tensors
+        d_weights = torch.bmm(d_context, rows.transpose(1, 2))
+        d_scores = weights * (d_weights - (d_weights * weights).sum(-1, keepdim=True))  # softmax backward
+        d_scores.mul_(ctx.scale)
+        d_rows = torch.bmm(weights.transpose(1, 2), d_context).baddbmm_(d_scores.transpose(1, 2), u)
+        return torch.bmm(d_scores, rows), d_rows, None, None
+
+
 class _AttentionEncoder(nn.Module):
     """Per-row token MLP, own token (row 0) attends over present rows, then Linear -> ReLU."""
 
@@ -218,12 +247,15 @@ class _AttentionEncoder(nn.Module):
     def forward(self, entities: torch.Tensor, mask: torch.Tensor, last_action: torch.Tensor) -> torch.Tensor:
         lead = entities.shape[:-2]
         n_rows = full_rows = entities.shape[-2]
-        # Zero absent rows too, so junk (even inf/nan) in padding can never leak through.
-        rows = entities * mask.unsqueeze(-1)
+        # Zero absent rows (a fill, not a product: junk, even inf/nan, in padding never leaks through).
+        absent = ~mask.unsqueeze(-1)
+        rows = entities.masked_fill(absent, 0.0)
         if self.relative:
             tail = rows[..., -self.relative :]
-            rel = (tail - tail[..., :1, :]) * mask.unsqueeze(-1)
-            rows = torch.cat([rows, rel], dim=-1)
+            rows = torch.cat([rows, (tail - tail[..., :1, :]).masked_fill_(absent, 0.0)], dim=-1)
+        # A constant-1 column carries the first Linear's bias inside its matmul (no bias copy into,
+        # and no bias-gradient sum over, the [rows, K] output).
+        rows = torch.cat([rows, rows.new_ones(*rows.shape[:-1], 1)], dim=-1)
         rows = rows.reshape(-1, n_rows, rows.shape[-1])
         ignore = ~mask.reshape(-1, n_rows)
         # The own row always counts as present (also guards all-padding learner rows against NaN).
@@ -233,15 +265,16 @@ class _AttentionEncoder(nn.Module):
         cols = torch.nonzero(~ignore.all(0)).squeeze(1)
         if len(cols) < n_rows:
             rows, ignore, n_rows = rows.index_select(1, cols), ignore.index_select(1, cols), len(cols)
-        rows = rows.reshape(-1, rows.shape[-1])
-        # Tokens of the attended rows only (in-domain MPEv2: under half of them): an ignored row
-        # gets softmax weight exactly 0, so its token (0 here) changes neither output nor gradient.
-        kept = torch.nonzero(~ignore.reshape(-1)).squeeze(1)
-        kept_tokens = self.token(rows.index_select(0, kept))
-        tokens = kept_tokens.new_zeros(rows.shape[0], kept_tokens.shape[-1]).index_copy(0, kept, kept_tokens)
-        tokens = tokens.reshape(-1, n_rows, tokens.shape[-1])
-        own = tokens[:, 0]
-        att, weights = self._own_query_attention(own, tokens, ignore)
+        first, _, second = self.token
+        w_first = torch.cat([first.weight, first.bias.unsqueeze(1)], dim=1).T
+        # The own token in full (it is the query and goes to the fc layer) ...
+        own = second(torch.relu(rows[:, 0] @ w_first))
+        # ... but of every row only the hidden layer: the token's second Linear is folded into the
+        # attention's key and value projections (see _own_query_attention). Ignored rows get one
+        # too (a hidden layer is cheaper than picking the attended rows out and back); their
+        # softmax weight is exactly 0, so it changes neither output nor gradient.
+        hidden = (rows @ w_first).relu_()
+        att, weights = self._own_query_attention(own, hidden, ignore)
         if self.record_weights:
             full = weights.new_zeros(*weights.shape[:-1], full_rows).index_copy(-1, cols, weights.detach())
             self.weights = full.reshape(*lead, *full.shape[1:])
@@ -249,28 +282,34 @@ class _AttentionEncoder(nn.Module):
         return torch.relu(self.fc(x)).reshape(*lead, -1)
 
     def _own_query_attention(
-        self, own: torch.Tensor, tokens: torch.Tensor, ignore: torch.Tensor
+        self, own: torch.Tensor, hidden: torch.Tensor, ignore: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``self.attn(own, tokens, tokens, key_padding_mask=ignore)`` for the single query ``own``,
-        and its per-head weights ``[M, heads, rows]``.
+        """``self.attn(own, tokens, tokens, key_padding_mask=ignore)`` for the single query ``own``
+        (the own token, ``[M, K]``) over the tokens ``token(row) = W2 hidden + b2`` of the rows,
+        given their hidden layers ``hidden [M, rows, K]`` (``W2, b2``: the token MLP's second
+        Linear); and its per-head weights ``[M, heads, rows]``.
 
-        Same parameters and result as ``nn.MultiheadAttention``, cheaper for one query: the key
-        projection is folded into the query (``q W_k . token``; the key bias adds the same
-        score to every row and cancels in the softmax) and the value projection is applied
-        after the weighted sum of tokens (the weights sum to 1, so the value bias passes as is).
+        Same parameters and result as ``nn.MultiheadAttention`` on the tokens, cheaper for one
+        query: no key, value or second-layer token is computed per row. The key projection and
+        ``W2`` are folded into the query (``q . W_k (W2 h + b2) = (q W_k W2) . h + q W_k b2``, the
+        last term and the key bias add the same score to every row and cancel in the softmax);
+        the value projection and ``W2`` are applied after the weighted sum of hidden layers (the
+        weights sum to 1, so ``W_v b2 + b_v`` passes as is).
         """
         attn = self.attn
         m, hid = own.shape
         heads = attn.num_heads
         d = hid // heads
+        second = self.token[2]
         w_q, w_k, w_v = attn.in_proj_weight.split(hid)
         b_q, _, b_v = attn.in_proj_bias.split(hid)
         q = (own @ w_q.T + b_q).view(m, heads, d)
-        u = torch.einsum("mhd,hdk->mhk", q, w_k.view(heads, d, hid))  # query folded through W_k
-        scores = torch.einsum("mhk,mek->mhe", u, tokens) / math.sqrt(d)
-        weights = torch.softmax(scores.masked_fill(ignore[:, None, :], float("-inf")), dim=-1)
-        context = torch.einsum("mhe,mek->mhk", weights, tokens)
-        values = torch.einsum("mhk,hdk->mhd", context, w_v.view(heads, d, hid)) + b_v.view(heads, d)
+        w_k2 = (w_k @ second.weight).view(heads, d, -1)  # [heads, d, K]: keys of hidden layers
+        u = torch.einsum("mhd,hdk->mhk", q, w_k2)  # query folded through W_k W2
+        context, weights = _AttendOneQuery.apply(u, hidden, ignore, 1.0 / math.sqrt(d))
+        w_v2 = (w_v @ second.weight).view(heads, d, -1)
+        b_v2 = (w_v @ second.bias + b_v).view(heads, d)
+        values = torch.einsum("mhk,hdk->mhd", context, w_v2) + b_v2
         return attn.out_proj(values.reshape(m, hid)), weights
 
 
