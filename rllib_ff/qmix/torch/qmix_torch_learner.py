@@ -25,7 +25,9 @@ imagine.
 Work: only the slots up to the last one present in the batch are unrolled and mixed, and of
 those only the steps an agent is present (each (episode, slot) span packed from its entry
 step, longest first); the update is GEMM-bound on CPU, so skipping absent steps (a third of
-an in-domain MPEv2 batch) is what saves time.
+an in-domain MPEv2 batch) is what saves time. Building the learner raises the process's glibc
+malloc thresholds so that each update reuses the previous one's memory
+(:mod:`rllib_ff.qmix.torch.allocator`).
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ from rllib_ff.qmix.constants import (
 )
 from rllib_ff.qmix.episodes import EpisodeCols as C
 from rllib_ff.qmix.qmix_learner import QMIXLearner
+from rllib_ff.qmix.torch.allocator import keep_freed_memory
 
 
 class QMIXTorchLearner(QMIXLearner, TorchLearner):
@@ -62,6 +65,13 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
     #: checked against; same loss and gradients). For benchmarks comparing the two
     #: (``scripts/bench_update.py --compare-reference``); training leaves it False.
     reference_unroll: bool = False
+
+    @override(TorchLearner)
+    def build(self) -> None:
+        super().build()
+        # Updates free and re-allocate the same large tensors: keep them in the heap instead of
+        # page-faulting them in again every update (see rllib_ff.qmix.torch.allocator).
+        keep_freed_memory()
 
     @override(TorchLearner)
     def configure_optimizers_for_module(self, module_id: str, config=None) -> None:
