@@ -460,11 +460,14 @@ def test_plain_mlp_reads_every_capacity_slot() -> None:
         assert torch.equal(q_values(plain, changed), q_values(plain, obs_absent)), row
 
 
-def reference_encoder(enc: Any, ent: torch.Tensor, mask: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
+def reference_encoder(
+    enc: Any, ent: torch.Tensor, mask: torch.Tensor, last: torch.Tensor, weights: list | None = None
+) -> torch.Tensor:
     """The attention encoder as its docstring states it, with plain torch modules: every row (plus
     its last ``relative`` columns minus the own row's) through ``enc.token``, the own token
     querying all tokens through ``nn.MultiheadAttention`` (absent rows masked, the own row
-    always present), then ``fc``."""
+    always present), then ``fc``. Appends the per-head weights ``[*lead, heads, E]`` to
+    ``weights`` when given."""
     e = ent.shape[-2]
     rows = ent * mask.unsqueeze(-1)
     if enc.relative:
@@ -473,7 +476,9 @@ def reference_encoder(enc: Any, ent: torch.Tensor, mask: torch.Tensor, last: tor
     tokens = enc.token(rows).reshape(-1, e, enc.attn.embed_dim)
     ignore = ~mask.reshape(-1, e)
     ignore[:, 0] = False
-    att, _ = enc.attn(tokens[:, :1], tokens, tokens, key_padding_mask=ignore, need_weights=False)
+    att, w = enc.attn(tokens[:, :1], tokens, tokens, key_padding_mask=ignore, average_attn_weights=False)
+    if weights is not None:
+        weights.append(w[:, :, 0].reshape(*ent.shape[:-2], -1, e).detach())
     x = torch.cat([att[:, 0], tokens[:, 0], last.reshape(-1, last.shape[-1])], dim=-1)
     return torch.relu(enc.fc(x)).reshape(*ent.shape[:-2], -1)
 
@@ -490,7 +495,8 @@ def outputs_and_grads(enc: Any, fn: Any, *args: torch.Tensor) -> tuple[torch.Ten
 def test_attention_encoder_equals_its_plain_reference(relative: int) -> None:
     """The folded encoder (per row only the token's hidden layer, its second Linear and the key and
     value projections folded into the query, the bias inside the matmul, its own attention
-    backward) gives the output and the gradient of every parameter of the plain reference."""
+    backward) gives the output, the per-head attention weights and the gradient of every parameter
+    of the plain reference."""
     from rllib_ff.modules.agent import _AttentionEncoder
 
     torch.manual_seed(0)
@@ -500,9 +506,14 @@ def test_attention_encoder_equals_its_plain_reference(relative: int) -> None:
     mask[..., 12:] = False  # rows no query attends
     mask[0, 0, 0] = False  # a padding row: the own row still counts
     last = torch.randn(2, 3, 5)
+    enc.record_weights = True
     out, grads = outputs_and_grads(enc, enc, ent, mask, last)
-    ref, ref_grads = outputs_and_grads(enc, functools.partial(reference_encoder, enc), ent, mask, last)
+    ref_weights: list[torch.Tensor] = []
+    ref, ref_grads = outputs_and_grads(
+        enc, functools.partial(reference_encoder, enc, weights=ref_weights), ent, mask, last
+    )
     torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(enc.weights, ref_weights[0], rtol=1e-5, atol=1e-6)  # [B, T, heads, E]
     for k in grads:
         torch.testing.assert_close(grads[k], ref_grads[k], rtol=1e-5, atol=1e-6)
 
