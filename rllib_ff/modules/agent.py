@@ -267,7 +267,9 @@ class _AttentionEncoder(nn.Module):
             rows, ignore, n_rows = rows.index_select(1, cols), ignore.index_select(1, cols), len(cols)
         first, _, second = self.token
         w_first = torch.cat([first.weight, first.bias.unsqueeze(1)], dim=1).T
-        # The own token in full (it is the query and goes to the fc layer) ...
+        # The own token in full (it is the query and goes to the fc layer); its hidden layer is
+        # computed again rather than sliced out of `hidden` below, whose slice would backpropagate
+        # through a zero-filled [M, rows, K] gradient and a second sum over it ...
         own = second(torch.relu(rows[:, 0] @ w_first))
         # ... but of every row only the hidden layer: the token's second Linear is folded into the
         # attention's key and value projections (see _own_query_attention). Ignored rows get one

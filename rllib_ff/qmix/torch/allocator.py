@@ -52,5 +52,6 @@ def _set_thresholds() -> bool:
     if mallopt is None or not hasattr(libc, "gnu_get_libc_version"):
         return False
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
-    # mallopt returns 1 on success; the mmap threshold first, so no later block is mmapped.
+    # mallopt returns 1 on success; the mmap threshold first, so no later block is mmapped. `&`,
+    # not `and`: the trim threshold is set even if the first call fails.
     return bool(mallopt(_M_MMAP_THRESHOLD, THRESHOLD_BYTES)) & bool(mallopt(_M_TRIM_THRESHOLD, THRESHOLD_BYTES))
