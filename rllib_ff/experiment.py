@@ -44,6 +44,7 @@ from typing import Any
 
 import mpev2
 from mpev2.fileio import atomic_file, current_umask
+from ray.rllib.utils.metrics import ALL_MODULES, LEARNER_RESULTS
 
 from rllib_ff.configs import (
     FLICKER_FUSION,
@@ -65,7 +66,16 @@ from rllib_ff.metrics import (
     eval_return_std,
 )
 from rllib_ff.metrics import EPSILON as EPSILON_COL
-from rllib_ff.qmix.constants import EPSILON, TEAM_RETURN_MEAN, TEAM_RETURN_STD
+from rllib_ff.qmix.constants import (
+    EPSILON,
+    LOSS,
+    Q_TOT_MEAN,
+    REFIL_IM_LOSS,
+    TARGET_MEAN,
+    TD_LOSS,
+    TEAM_RETURN_MEAN,
+    TEAM_RETURN_STD,
+)
 from rllib_ff.qmix.qmix import QMIXConfig
 
 CHECKPOINT_DIR = "checkpoint"
@@ -382,7 +392,7 @@ def run(
             log(
                 f"iter {result['training_iteration']:4d}  env_steps {steps:8d}/{total_env_steps}  "
                 f"{steps / max(now, 1e-9):7.0f} steps/s  train team_return {train_return:9.2f}  "
-                f"epsilon {result.get(EPSILON, float('nan')):.3f}"
+                f"epsilon {result.get(EPSILON, float('nan')):.3f}{_learner_summary(result)}"
             )
         evaluated = steps >= next_test or steps >= total_env_steps
         if evaluated:
@@ -397,6 +407,18 @@ def run(
     if out is not None:
         log(f"checkpoint: {out / CHECKPOINT_DIR}")
     return algo, rows
+
+
+#: Learner metrics of the progress line, in its order (absent ones, e.g. before the first update, left out).
+PROGRESS_LEARNER_METRICS = (LOSS, TD_LOSS, REFIL_IM_LOSS, Q_TOT_MEAN, TARGET_MEAN)
+
+
+def _learner_summary(result: Mapping[str, Any]) -> str:
+    """``"  loss 0.512  td_loss 0.512  q_tot_mean -0.210 ..."`` from an iteration's learner results
+    (the last update's values), or ``""`` before the first update: a diverging value function
+    shows here long before the evaluation returns fall."""
+    learner = result.get(LEARNER_RESULTS, {}).get(ALL_MODULES, {})
+    return "".join(f"  {k} {float(learner[k]):.3f}" for k in PROGRESS_LEARNER_METRICS if k in learner)
 
 
 def _resumable_state(out: Path | None, budget: Mapping[str, Any], spec: Any) -> dict[str, Any]:

@@ -241,3 +241,19 @@ def test_full_disk_at_a_save_keeps_the_previous_checkpoint(ray_session: None, tm
     assert not (out / CHECKPOINT_DIR / "partial").exists()
     assert [p.name for p in out.iterdir() if p.name.startswith(".")] == [], "no temp folder left behind"
     assert len(pd.read_csv(out / EVAL_CSV)) == 1
+
+
+def test_progress_line_shows_the_learner_metrics() -> None:
+    """The per-iteration progress line carries the last update's learner metrics in a fixed order
+    (REFIL's imagined loss when there is one), and nothing before the first update."""
+    from ray.rllib.utils.metrics import ALL_MODULES, LEARNER_RESULTS
+
+    from rllib_ff.experiment import _learner_summary
+    from rllib_ff.qmix.constants import LOSS, Q_TOT_MEAN, REFIL_IM_LOSS, TARGET_MEAN, TD_LOSS
+
+    learner = {TARGET_MEAN: 0.25, Q_TOT_MEAN: -0.5, TD_LOSS: 1.0, LOSS: 0.75, REFIL_IM_LOSS: 0.5}
+    line = _learner_summary({LEARNER_RESULTS: {ALL_MODULES: learner}})
+    assert line == "  loss 0.750  td_loss 1.000  refil_imagined_loss 0.500  q_tot_mean -0.500  target_mean 0.250"
+    del learner[REFIL_IM_LOSS]
+    assert "refil" not in _learner_summary({LEARNER_RESULTS: {ALL_MODULES: learner}})
+    assert _learner_summary({}) == ""
