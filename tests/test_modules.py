@@ -518,22 +518,45 @@ def test_attention_encoder_equals_its_plain_reference(relative: int) -> None:
         torch.testing.assert_close(grads[k], ref_grads[k], rtol=1e-5, atol=1e-6)
 
 
-def test_attend_one_query_gradients() -> None:
-    """The single-query attention's hand-written backward passes torch's gradcheck; its weights are
-    not differentiable, 0 on ignored rows, and its context is softmax(u . rows * scale) @ rows."""
-    from rllib_ff.modules.agent import _AttendOneQuery
+def _plain_attend_hidden_rows(rows, w_first, q, w_k2, w_v2, ignore, scale):
+    """What :class:`_AttendHiddenRows` computes, written with plain differentiable ops."""
+    hidden = torch.relu(rows @ w_first)
+    u = torch.einsum("mhd,hdk->mhk", q, w_k2)
+    scores = (u @ hidden.transpose(1, 2) * scale).masked_fill(ignore[:, None], float("-inf"))
+    return torch.einsum("mhk,hdk->mhd", torch.softmax(scores, -1) @ hidden, w_v2)
 
+
+@pytest.mark.parametrize("block", [2, 512])
+def test_attend_hidden_rows_gradients(block: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The blockwise single-query attention over hidden layers (one block, and blocks of 2 with a
+    short last one): its hand-written backward passes torch's gradcheck for every input; its
+    weights are not differentiable, 0 on ignored rows; its values and gradients equal the plain
+    ops', also when the rows need no gradient (the learner's rows are data)."""
+    from rllib_ff.modules import agent
+
+    monkeypatch.setattr(agent, "ATTEND_BLOCK", block)
     torch.manual_seed(0)
-    u = torch.randn(5, 2, 3, dtype=torch.float64, requires_grad=True)
-    rows = torch.randn(5, 4, 3, dtype=torch.float64, requires_grad=True)
-    ignore = torch.rand(5, 4) > 0.5
+    m, r, f, heads, d, k = 5, 4, 3, 2, 3, 6
+    inputs = [
+        torch.randn(*shape, dtype=torch.float64, requires_grad=True)
+        for shape in ((m, r, f), (f, k), (m, heads, d), (heads, d, k), (heads, d, k))
+    ]
+    ignore = torch.rand(m, r) > 0.5
     ignore[:, 0] = False
-    torch.autograd.gradcheck(lambda a, b: _AttendOneQuery.apply(a, b, ignore, 0.7)[0], (u, rows))
-    context, weights = _AttendOneQuery.apply(u, rows, ignore, 0.7)
+
+    def fused(*xs):
+        return agent._AttendHiddenRows.apply(*xs, ignore, 0.7)
+
+    torch.autograd.gradcheck(lambda *xs: fused(*xs)[0], inputs)
+    values, weights = fused(*inputs)
     assert not weights.requires_grad
     assert (weights[ignore.unsqueeze(1).expand_as(weights)] == 0).all()
-    scores = (u @ rows.transpose(1, 2) * 0.7).masked_fill(ignore[:, None], float("-inf"))
-    torch.testing.assert_close(context, torch.softmax(scores, -1) @ rows)
+    torch.testing.assert_close(values, _plain_attend_hidden_rows(*inputs, ignore, 0.7))
+    data = [inputs[0].detach(), *inputs[1:]]
+    got = torch.autograd.grad(fused(*data)[0].square().sum(), data[1:])
+    want = torch.autograd.grad(_plain_attend_hidden_rows(*data, ignore, 0.7).square().sum(), data[1:])
+    for g, w in zip(got, want, strict=True):
+        torch.testing.assert_close(g, w)
 
 
 def test_recorded_attention_weights_are_the_forward_pass_weights() -> None:

@@ -198,30 +198,99 @@ class _MLPEncoder(nn.Module):
         return torch.relu(self.fc(x))
 
 
-class _AttendOneQuery(torch.autograd.Function):
-    """``softmax(u . rows^T * scale, ignored rows -inf) @ rows`` per agent-step, one query per head:
-    ``u [M, heads, K]``, ``rows [M, R, K]``, ``ignore [M, R]`` -> ``(context [M, heads, K], weights
-    [M, heads, R])``. The same as autograd through ``bmm``/``softmax``/``bmm``, with a backward that
-    writes the rows' gradient of both uses in one buffer (no ``[M, R, K]`` sum of two). The
-    weights are returned for analysis only (not differentiable)."""
+#: Agent-steps per block of :class:`_AttendHiddenRows` (8 rows x 128 wide: 1 MiB of float32 hidden
+#: layers per block, which stay in cache between the ops that read them).
+ATTEND_BLOCK = 256
+
+
+class _AttendHiddenRows(torch.autograd.Function):
+    """Single-query attention over the rows' token hidden layers with folded key and value
+    projections, blockwise, storing nothing row-sized or hidden-wide:
+
+    ``hidden = relu(rows @ w_first)``, ``u = q W_k2`` (per head), ``weights = softmax(u . hidden^T
+    * scale, ignored rows -inf)``, ``values = (weights @ hidden) W_v2^T`` (per head), per agent-step.
+
+    ``rows [M, R, F]``, ``w_first [F, K]``, ``q [M, heads, d]``, ``w_k2, w_v2 [heads, d, K]``,
+    ``ignore [M, R]`` -> ``(values [M, heads, d], weights [M, heads, R])``. The same values and
+    gradients as autograd through the plain ops, computed :data:`ATTEND_BLOCK` agent-steps at a
+    time: each block's ``[block, R, K]`` hidden layers and ``[block, heads, K]`` folded queries and
+    contexts are made, used and dropped while in cache, and the backward makes them again (small
+    GEMMs) instead of reading stored ``[M, R, K]`` / ``[M, heads, K]`` tensors back from memory:
+    on the 2-core machine the update is bound by memory traffic over those tensors, not by
+    arithmetic. The weights are for analysis only (not differentiable).
+    """
 
     @staticmethod
-    def forward(ctx: Any, u: torch.Tensor, rows: torch.Tensor, ignore: torch.Tensor, scale: float) -> Any:
-        scores = torch.bmm(u, rows.transpose(1, 2)).mul_(scale)
-        weights = torch.softmax(scores.masked_fill_(ignore[:, None, :], float("-inf")), dim=-1)
-        ctx.save_for_backward(u, rows, weights)
+    def forward(
+        ctx: Any,
+        rows: torch.Tensor,
+        w_first: torch.Tensor,
+        q: torch.Tensor,
+        w_k2: torch.Tensor,
+        w_v2: torch.Tensor,
+        ignore: torch.Tensor,
+        scale: float,
+    ) -> Any:
+        values, blocks = [], []
+        for lo in range(0, max(ignore.shape[0], 1), ATTEND_BLOCK):  # one (empty) block for M = 0
+            hi = lo + ATTEND_BLOCK
+            hidden = (rows[lo:hi] @ w_first).relu_()
+            u = torch.einsum("mhd,hdk->mhk", q[lo:hi], w_k2)
+            scores = torch.bmm(u, hidden.transpose(1, 2)).mul_(scale)
+            blocks.append(torch.softmax(scores.masked_fill_(ignore[lo:hi, None, :], float("-inf")), dim=-1))
+            values.append(torch.einsum("mhk,hdk->mhd", torch.bmm(blocks[-1], hidden), w_v2))
+        weights = torch.cat(blocks)
+        ctx.save_for_backward(rows, w_first, q, w_k2, w_v2, weights)
         ctx.scale = scale
         ctx.mark_non_differentiable(weights)
-        return torch.bmm(weights, rows), weights
+        return torch.cat(values), weights
 
     @staticmethod
-    def backward(ctx: Any, d_context: torch.Tensor, _d_weights: Any) -> Any:
-        u, rows, weights = ctx.saved_tensors
-        d_weights = torch.bmm(d_context, rows.transpose(1, 2))
-        d_scores = weights * (d_weights - (d_weights * weights).sum(-1, keepdim=True))  # softmax backward
-        d_scores.mul_(ctx.scale)
-        d_rows = torch.bmm(weights.transpose(1, 2), d_context).baddbmm_(d_scores.transpose(1, 2), u)
-        return torch.bmm(d_scores, rows), d_rows, None, None
+    def backward(ctx: Any, d_values: torch.Tensor, _d_weights: Any) -> Any:
+        rows, w_first, q, w_k2, w_v2, weights = ctx.saved_tensors
+        need = ctx.needs_input_grad[:5]
+        d_rows: list[torch.Tensor] = []
+        d_q: list[torch.Tensor] = []
+        d_w = torch.zeros_like(w_first) if need[1] else None
+        d_k2 = torch.zeros_like(w_k2) if need[3] else None
+        d_v2 = torch.zeros_like(w_v2) if need[4] else None
+        d_values = d_values.contiguous()
+        for lo in range(0, max(rows.shape[0], 1), ATTEND_BLOCK):
+            hi = lo + ATTEND_BLOCK
+            r, w, dv, qq = rows[lo:hi], weights[lo:hi], d_values[lo:hi], q[lo:hi]
+            hidden = (r @ w_first).relu_()
+            u = torch.einsum("mhd,hdk->mhk", qq, w_k2)
+            if d_v2 is not None:
+                d_v2 += torch.einsum("mhd,mhk->hdk", dv, torch.bmm(w, hidden))
+            d_context = torch.einsum("mhd,hdk->mhk", dv, w_v2)
+            d_weights = torch.bmm(d_context, hidden.transpose(1, 2))
+            d_scores = w * (d_weights - (d_weights * w).sum(-1, keepdim=True))  # softmax backward
+            d_scores.mul_(ctx.scale)
+            if need[2] or d_k2 is not None:
+                d_u = torch.bmm(d_scores, hidden)
+                if need[2]:
+                    d_q.append(torch.einsum("mhk,hdk->mhd", d_u, w_k2))
+                if d_k2 is not None:
+                    d_k2 += torch.einsum("mhd,mhk->hdk", qq, d_u)
+            if not (need[0] or need[1]):
+                continue
+            # Both uses of the hidden layers (scores and context) in one buffer, then relu's
+            # backward (threshold_backward: ~30x faster here than a masked_fill with a bool mask).
+            d_hidden = torch.bmm(w.transpose(1, 2), d_context).baddbmm_(d_scores.transpose(1, 2), u)
+            d_hidden = torch.ops.aten.threshold_backward(d_hidden, hidden, 0.0).reshape(-1, hidden.shape[-1])
+            if d_w is not None:
+                d_w.addmm_(r.reshape(-1, r.shape[-1]).T, d_hidden)
+            if need[0]:
+                d_rows.append((d_hidden @ w_first.T).view(r.shape))
+        return (
+            torch.cat(d_rows) if need[0] else None,
+            d_w,
+            torch.cat(d_q) if need[2] else None,
+            d_k2,
+            d_v2,
+            None,
+            None,
+        )
 
 
 class _AttentionEncoder(nn.Module):
@@ -266,17 +335,18 @@ class _AttentionEncoder(nn.Module):
         if len(cols) < n_rows:
             rows, ignore, n_rows = rows.index_select(1, cols), ignore.index_select(1, cols), len(cols)
         first, _, second = self.token
-        w_first = torch.cat([first.weight, first.bias.unsqueeze(1)], dim=1).T
-        # The own token in full (it is the query and goes to the fc layer); its hidden layer is
-        # computed again rather than sliced out of `hidden` below, whose slice would backpropagate
-        # through a zero-filled [M, rows, K] gradient and a second sum over it ...
+        # Built [in + 1, K] contiguous, not as the transpose of a [K, in + 1] matrix: autograd gives
+        # a weight gradient the layout of the weight, and as a transpose it is ``d_hidden^T @ rows``,
+        # a [K, rows] x [rows, in + 1] product that MKL runs ~13x slower than ``rows^T @ d_hidden``
+        # on an AVX2 CPU (measured 146 against 11 ms for 82,720 rows).
+        w_first = torch.cat([first.weight.T, first.bias.unsqueeze(0)], dim=0)
+        # The own token in full (it is the query and goes to the fc layer) ...
         own = second(torch.relu(rows[:, 0] @ w_first))
-        # ... but of every row only the hidden layer: the token's second Linear is folded into the
-        # attention's key and value projections (see _own_query_attention). Ignored rows get one
-        # too (a hidden layer is cheaper than picking the attended rows out and back); their
-        # softmax weight is exactly 0, so it changes neither output nor gradient.
-        hidden = (rows @ w_first).relu_()
-        att, weights = self._own_query_attention(own, hidden, ignore)
+        # ... but of every row only the hidden layer, inside the attention: the token's second
+        # Linear is folded into the attention's key and value projections (see
+        # _own_query_attention). Ignored rows get one too (cheaper than picking the attended rows
+        # out and back); their softmax weight is exactly 0, so it changes neither output nor gradient.
+        att, weights = self._own_query_attention(own, rows, w_first, ignore)
         if self.record_weights:
             full = weights.new_zeros(*weights.shape[:-1], full_rows).index_copy(-1, cols, weights.detach())
             self.weights = full.reshape(*lead, *full.shape[1:])
@@ -284,12 +354,13 @@ class _AttentionEncoder(nn.Module):
         return torch.relu(self.fc(x)).reshape(*lead, -1)
 
     def _own_query_attention(
-        self, own: torch.Tensor, hidden: torch.Tensor, ignore: torch.Tensor
+        self, own: torch.Tensor, rows: torch.Tensor, w_first: torch.Tensor, ignore: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``self.attn(own, tokens, tokens, key_padding_mask=ignore)`` for the single query ``own``
         (the own token, ``[M, K]``) over the tokens ``token(row) = W2 hidden + b2`` of the rows,
-        given their hidden layers ``hidden [M, rows, K]`` (``W2, b2``: the token MLP's second
-        Linear); and its per-head weights ``[M, heads, rows]``.
+        whose hidden layers are ``hidden = relu(rows @ w_first)`` (``rows [M, R, F + 1]`` with the
+        bias column; ``W2, b2``: the token MLP's second Linear); and its per-head weights
+        ``[M, heads, rows]``.
 
         Same parameters and result as ``nn.MultiheadAttention`` on the tokens, cheaper for one
         query: no key, value or second-layer token is computed per row. The key projection and
@@ -307,12 +378,10 @@ class _AttentionEncoder(nn.Module):
         b_q, _, b_v = attn.in_proj_bias.split(hid)
         q = (own @ w_q.T + b_q).view(m, heads, d)
         w_k2 = (w_k @ second.weight).view(heads, d, -1)  # [heads, d, K]: keys of hidden layers
-        u = torch.einsum("mhd,hdk->mhk", q, w_k2)  # query folded through W_k W2
-        context, weights = _AttendOneQuery.apply(u, hidden, ignore, 1.0 / math.sqrt(d))
-        w_v2 = (w_v @ second.weight).view(heads, d, -1)
+        w_v2 = (w_v @ second.weight).view(heads, d, -1)  # values of hidden layers
         b_v2 = (w_v @ second.bias + b_v).view(heads, d)
-        values = torch.einsum("mhk,hdk->mhd", context, w_v2) + b_v2
-        return attn.out_proj(values.reshape(m, hid)), weights
+        values, weights = _AttendHiddenRows.apply(rows, w_first, q, w_k2, w_v2, ignore, 1.0 / math.sqrt(d))
+        return attn.out_proj((values + b_v2).reshape(m, hid)), weights
 
 
 class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI):
