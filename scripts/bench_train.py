@@ -214,6 +214,7 @@ class Totals:
     phase_s: dict[str, float]
     sample_s: float
     dropout_s: float
+    agent_steps: int = 0
 
     def minus(self, earlier: Totals) -> Totals:
         return Totals(
@@ -223,6 +224,7 @@ class Totals:
             {k: v - earlier.phase_s[k] for k, v in self.phase_s.items()},
             self.sample_s - earlier.sample_s,
             self.dropout_s - earlier.dropout_s,
+            self.agent_steps - earlier.agent_steps,
         )
 
 
@@ -232,6 +234,7 @@ def totals(result: dict[str, Any]) -> Totals:
         CONNECTOR_TIMERS,
         ENV_RUNNER_RESULTS,
         ENV_TO_MODULE_CONNECTOR,
+        NUM_AGENT_STEPS_SAMPLED_LIFETIME,
         NUM_ENV_STEPS_SAMPLED_LIFETIME,
         SAMPLE_TIMER,
         SYNCH_ENV_CONNECTOR_STATES_TIMER,
@@ -266,7 +269,15 @@ def totals(result: dict[str, Any]) -> Totals:
         phase_s=phase_s,
         sample_s=float(runner.get(SAMPLE_TIMER, 0.0)),
         dropout_s=float(dropout.get(dropout_timer(), 0.0)),
+        agent_steps=agent_step_total(runner.get(NUM_AGENT_STEPS_SAMPLED_LIFETIME, 0)),
     )
+
+
+def agent_step_total(value: Any) -> int:
+    """RLlib's ``num_agent_steps_sampled_lifetime``: a per-agent dict on the new API stack (summed), or a number."""
+    if isinstance(value, dict):
+        return int(sum(float(v) for v in value.values()))
+    return int(value or 0)
 
 
 def update_times_s(result: dict[str, Any]) -> list[float]:
@@ -298,6 +309,7 @@ class Result:
     train_batch_size: int = 0
     iters: int = 0
     steps: int = 0
+    agent_steps: int = 0
     wall_s: float = 0.0
     updates: int = 0
     result_updates: int = 0
@@ -320,6 +332,11 @@ class Result:
     @property
     def rate(self) -> float:
         return self.steps / self.wall_s if self.wall_s > 0 else 0.0
+
+    @property
+    def agents_per_step(self) -> float:
+        """Agents acting per env step in the window (the learner's work grows with it)."""
+        return self.agent_steps / self.steps if self.steps else 0.0
 
     @property
     def sample_rate(self) -> float:
@@ -484,6 +501,7 @@ def bench_method(
             update_s += update_times_s(result)
         window = totals(result).minus(start)
         res.steps, res.updates, res.target_updates = window.steps, window.updates, window.target_updates
+        res.agent_steps = window.agent_steps
         res.update_ms = [1e3 * x for x in update_s]
         res.phase_s = window.phase_s
         res.timers = {k: float(v) for k, v in result.get("timers", {}).items() if isinstance(v, (int, float))}
@@ -610,7 +628,7 @@ def report_summary(results: Sequence[Result], log: Callable) -> None:
         log(f"medians over {repeats} repeats (methods run in rotation, each on a fresh algorithm):")
     log(
         f"{'method':<18}{'end-to-end':>12}{'sampling-only':>15}{'update ms':>11}{'upd/1k steps':>14}"
-        f"{'learner ceiling':>17}{'fraction':>10}{'updates':>9}{'peak RSS MiB':>14}"
+        f"{'learner ceiling':>17}{'fraction':>10}{'updates':>9}{'peak RSS MiB':>14}{'agents/step':>13}"
     )
     rows = {}
     for method, rs in by_method.items():
@@ -622,9 +640,10 @@ def report_summary(results: Sequence[Result], log: Callable) -> None:
         rep = median_result(rs)
         rows[method] = (rate, sample_rate, rs)
         rss = f"{rep.driver_rss_mib + rep.runner_rss_mib:,.0f}"
+        agents = statistics.median([r.agents_per_step for r in rs])
         log(
             f"{method:<18}{rate:>12,.0f}{sample_rate:>15,.0f}{upd:>11.1f}{per_k:>14.2f}{ceiling:>17,.0f}"
-            f"{fraction:>10.2f}{rep.updates:>9}{rss:>14}"
+            f"{fraction:>10.2f}{rep.updates:>9}{rss:>14}{agents:>13.3f}"
         )
     for method, (rate, sample_rate, rs) in rows.items():
         base = rows.get(rs[0].baseline or "")
@@ -638,6 +657,17 @@ def report_summary(results: Sequence[Result], log: Callable) -> None:
             per = [overhead_pct(b.rate, r.rate) for b, r in zip(base[2], rs)]
             line += " (per repeat, end-to-end: " + ", ".join(f"{x:+.1f}%" for x in per) + ")"
         log(line)
+        # The learner's work grows with the agents per env step, and FlickerFusion trains on its own
+        # reset compositions (the reference code's weights), so per agent step is the like-for-like cost.
+        agent_rate = statistics.median([r.rate * r.agents_per_step for r in rs])
+        base_agent_rate = statistics.median([r.rate * r.agents_per_step for r in base[2]])
+        more = statistics.median([r.agents_per_step for r in rs]) / max(
+            statistics.median([r.agents_per_step for r in base[2]]), 1e-9
+        )
+        log(
+            f"  per agent step: {overhead_pct(base_agent_rate, agent_rate):+.1f}% end-to-end; "
+            f"{method}'s training episodes have {100 * (more - 1):+.1f}% agents per env step"
+        )
         share = statistics.median([100 * r.dropout_s / max(r.runner_s.get(R_SAMPLE, 0.0), 1e-9) for r in rs])
         log(f"  {R_DROPOUT} itself: {share:.1f}% of the runner's sample time (median; timed on the runner)")
     for method, (rate, _, rs) in rows.items():

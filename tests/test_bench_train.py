@@ -62,6 +62,9 @@ def test_bench_train_prints_throughput_sampling_and_memory(capsys: pytest.Captur
         out,
         re.M,
     ), out
+    # Agents per env step from RLlib's per-agent step counts: in-domain Spread has 1 to 4 agents.
+    m = re.search(r"^qmix_mlp\s.*\s(\d+\.\d{3})$", out, re.M)
+    assert m and 1.0 <= float(m.group(1)) <= 4.0, out
     assert re.search(
         r"^target spread mlp >= 1,000 env steps/s end-to-end, stretch 1,300: "
         r"qmix_mlp (MET|NOT MET); stretch (MET|NOT MET)$",
@@ -93,7 +96,15 @@ def test_summary_reports_medians_and_ff_overhead_per_repeat() -> None:
     bench = load_bench_train()
 
     def result(method: str, baseline: str | None, rate: float, dropout_share: float = 0.0) -> object:
-        r = bench.Result(method, baseline, steps=int(rate * 10), wall_s=10.0, sample_steps=int(rate * 11))
+        agents = 2.2 if method.startswith("ff_") else 2.0  # FF's training compositions: 10% more agents
+        r = bench.Result(
+            method,
+            baseline,
+            steps=int(rate * 10),
+            agent_steps=int(agents * rate * 10),
+            wall_s=10.0,
+            sample_steps=int(rate * 11),
+        )
         r.sample_wall_s = 10.0
         r.runner_s = {bench.R_SAMPLE: 4.0}
         r.dropout_s = 4.0 * dropout_share
@@ -116,6 +127,16 @@ def test_summary_reports_medians_and_ff_overhead_per_repeat() -> None:
     assert "overhead ff_mlp vs qmix_mlp (wall time per env step): +4.8% end-to-end" in text
     assert "(per repeat, end-to-end: +11.1%, +4.8%, +4.3%)" in text
     assert "EntityDropout itself: 3.0% of the runner's sample time" in text
+    # Per agent step: 2.0 * 1100 = 2200 against 2.2 * 1050 = 2310 agent steps/s, -4.8%.
+    assert "per agent step: -4.8% end-to-end; ff_mlp's training episodes have +10.0% agents per env step" in text
+    assert re.search(r"^qmix_mlp\s.*\s2\.000$", text, re.M) and re.search(r"^ff_mlp\s.*\s2\.200$", text, re.M), text
+
+
+def test_agent_steps_of_a_result() -> None:
+    """RLlib's per-agent lifetime counts (new API stack) are summed; a plain count is taken as is."""
+    bench = load_bench_train()
+    assert bench.agent_step_total({"agent_0": 300, "agent_1": 200.0}) == 500
+    assert bench.agent_step_total(42) == 42 and bench.agent_step_total(None) == 0
 
 
 @pytest.mark.parametrize(
