@@ -48,8 +48,10 @@ Networks
   rnn_hidden_dim) -> Linear(A)``. No parameter depends on ``E``, so one module runs with any
   number of entities. Computed so that, per row, only the token MLP's hidden layer is
   evaluated: its second Linear and the key and value projections are folded into the single
-  query (exact up to float rounding; see ``_AttentionEncoder._own_query_attention``), and rows no
-  query of the batch attends are left out.
+  query (exact up to float rounding; see ``_AttentionEncoder._own_query_attention``), rows no
+  query of the batch attends are left out, and the rows' hidden layers are made, used and dropped
+  in blocks of ``ATTEND_BLOCK`` agent-steps, never stored: the backward makes them again
+  (``_AttendHiddenRows``; on a 2-core CPU the update is bound by memory traffic, not arithmetic).
 
 Batches
 -------
