@@ -638,14 +638,14 @@ def report_summary(results: Sequence[Result], log: Callable) -> None:
         ceiling = statistics.median([r.learner_ceiling for r in rs])
         fraction = statistics.median([r.fraction for r in rs])
         rep = median_result(rs)
-        rows[method] = (rate, sample_rate, rs)
-        rss = f"{rep.driver_rss_mib + rep.runner_rss_mib:,.0f}"
         agents = statistics.median([r.agents_per_step for r in rs])
+        rows[method] = (rate, sample_rate, rs, agents)
+        rss = f"{rep.driver_rss_mib + rep.runner_rss_mib:,.0f}"
         log(
             f"{method:<18}{rate:>12,.0f}{sample_rate:>15,.0f}{upd:>11.1f}{per_k:>14.2f}{ceiling:>17,.0f}"
             f"{fraction:>10.2f}{rep.updates:>9}{rss:>14}{agents:>13.3f}"
         )
-    for method, (rate, sample_rate, rs) in rows.items():
+    for method, (rate, sample_rate, rs, agents) in rows.items():
         base = rows.get(rs[0].baseline or "")
         if base is None:
             continue
@@ -661,16 +661,14 @@ def report_summary(results: Sequence[Result], log: Callable) -> None:
         # reset compositions (the reference code's weights), so per agent step is the like-for-like cost.
         agent_rate = statistics.median([r.rate * r.agents_per_step for r in rs])
         base_agent_rate = statistics.median([r.rate * r.agents_per_step for r in base[2]])
-        more = statistics.median([r.agents_per_step for r in rs]) / max(
-            statistics.median([r.agents_per_step for r in base[2]]), 1e-9
-        )
+        more = agents / max(base[3], 1e-9)
         log(
             f"  per agent step: {overhead_pct(base_agent_rate, agent_rate):+.1f}% end-to-end; "
             f"{method}'s training episodes have {100 * (more - 1):+.1f}% agents per env step"
         )
         share = statistics.median([100 * r.dropout_s / max(r.runner_s.get(R_SAMPLE, 0.0), 1e-9) for r in rs])
         log(f"  {R_DROPOUT} itself: {share:.1f}% of the runner's sample time (median; timed on the runner)")
-    for method, (rate, _, rs) in rows.items():
+    for method, (rate, _, rs, _) in rows.items():
         target = TARGETS.get((rs[0].env, rs[0].backbone))
         if target is None:
             continue

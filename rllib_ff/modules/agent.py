@@ -261,7 +261,6 @@ class _AttendHiddenRows(torch.autograd.Function):
             hi = lo + ATTEND_BLOCK
             r, w, dv, qq = rows[lo:hi], weights[lo:hi], d_values[lo:hi], q[lo:hi]
             hidden = (r @ w_first).relu_()
-            u = torch.einsum("mhd,hdk->mhk", qq, w_k2)
             if d_v2 is not None:
                 d_v2 += torch.einsum("mhd,mhk->hdk", dv, torch.bmm(w, hidden))
             d_context = torch.einsum("mhd,hdk->mhk", dv, w_v2)
@@ -278,6 +277,7 @@ class _AttendHiddenRows(torch.autograd.Function):
                 continue
             # Both uses of the hidden layers (scores and context) in one buffer, then relu's
             # backward (threshold_backward: ~30x faster here than a masked_fill with a bool mask).
+            u = torch.einsum("mhd,hdk->mhk", qq, w_k2)
             d_hidden = torch.bmm(w.transpose(1, 2), d_context).baddbmm_(d_scores.transpose(1, 2), u)
             d_hidden = torch.ops.aten.threshold_backward(d_hidden, hidden, 0.0).reshape(-1, hidden.shape[-1])
             if d_w is not None:
