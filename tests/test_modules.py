@@ -491,12 +491,26 @@ def outputs_and_grads(enc: Any, fn: Any, *args: torch.Tensor) -> tuple[torch.Ten
     return out.detach(), {k: p.grad.clone() for k, p in enc.named_parameters()}
 
 
+@pytest.fixture(params=["masked", "sorted"])
+def attend_path(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """The encoder's two ways through the rows: one masked block (small batches, acting) or the
+    agent-steps sorted into blocks of equal attended-row counts (learner batches), here with
+    blocks of at most 5 rows so that a count spans several blocks."""
+    from rllib_ff.modules import agent
+
+    if request.param == "sorted":
+        monkeypatch.setattr(agent, "ATTEND_MASKED_MAX", 0)
+        monkeypatch.setattr(agent, "ATTEND_ROWS", 5)
+    return request.param
+
+
 @pytest.mark.parametrize("relative", [0, 4])
-def test_attention_encoder_equals_its_plain_reference(relative: int) -> None:
+def test_attention_encoder_equals_its_plain_reference(relative: int, attend_path: str) -> None:
     """The folded encoder (per row only the token's hidden layer, its second Linear and the key and
-    value projections folded into the query, the bias inside the matmul, its own attention
-    backward) gives the output, the per-head attention weights and the gradient of every parameter
-    of the plain reference."""
+    value projections folded into the query, the output projection into fc, the bias inside the
+    matmul, only attended rows encoded, its own attention backward) gives the output, the per-head
+    attention weights and the gradient of every parameter of the plain reference, both when the
+    batch is one masked block and when it is sorted into blocks of equal row counts."""
     from rllib_ff.modules.agent import _AttentionEncoder
 
     torch.manual_seed(0)
@@ -505,12 +519,14 @@ def test_attention_encoder_equals_its_plain_reference(relative: int) -> None:
     mask = torch.rand(2, 3, 14) > 0.5
     mask[..., 12:] = False  # rows no query attends
     mask[0, 0, 0] = False  # a padding row: the own row still counts
+    mask[1, 2, 1:] = False  # only the own row
+    ent[~mask] = float("nan")  # junk in padding never leaks through
     last = torch.randn(2, 3, 5)
     enc.record_weights = True
     out, grads = outputs_and_grads(enc, enc, ent, mask, last)
     ref_weights: list[torch.Tensor] = []
     ref, ref_grads = outputs_and_grads(
-        enc, functools.partial(reference_encoder, enc, weights=ref_weights), ent, mask, last
+        enc, functools.partial(reference_encoder, enc, weights=ref_weights), ent.nan_to_num(0.0), mask, last
     )
     torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(enc.weights, ref_weights[0], rtol=1e-5, atol=1e-6)  # [B, T, heads, E]
@@ -518,45 +534,87 @@ def test_attention_encoder_equals_its_plain_reference(relative: int) -> None:
         torch.testing.assert_close(grads[k], ref_grads[k], rtol=1e-5, atol=1e-6)
 
 
-def _plain_attend_hidden_rows(rows, w_first, q, w_k2, w_v2, ignore, scale):
+def _plain_attend_hidden_rows(rows, w_first, q, w_k2, w_v2, blocks, ignore, scale):
     """What :class:`_AttendHiddenRows` computes, written with plain differentiable ops."""
-    hidden = torch.relu(rows @ w_first)
-    u = torch.einsum("mhd,hdk->mhk", q, w_k2)
-    scores = (u @ hidden.transpose(1, 2) * scale).masked_fill(ignore[:, None], float("-inf"))
-    return torch.einsum("mhk,hdk->mhd", torch.softmax(scores, -1) @ hidden, w_v2)
+    values = []
+    lo = p = 0
+    for n, c in blocks:
+        hidden = torch.relu(rows[p : p + n * c].view(n, c, -1) @ w_first)
+        u = torch.einsum("mhd,hdk->mhk", q[lo : lo + n], w_k2)
+        scores = u @ hidden.transpose(1, 2) * scale
+        if ignore is not None:
+            scores = scores.masked_fill(ignore[:, None], float("-inf"))
+        values.append(torch.einsum("mhk,hdk->mhd", torch.softmax(scores, -1) @ hidden, w_v2))
+        lo, p = lo + n, p + n * c
+    return torch.cat(values)
 
 
-@pytest.mark.parametrize("block", [2, 512])
-def test_attend_hidden_rows_gradients(block: int, monkeypatch: pytest.MonkeyPatch) -> None:
-    """The blockwise single-query attention over hidden layers (one block, and blocks of 2 with a
-    short last one): its hand-written backward passes torch's gradcheck for every input; its
-    weights are not differentiable, 0 on ignored rows; its values and gradients equal the plain
-    ops', also when the rows need no gradient (the learner's rows are data)."""
+@pytest.mark.parametrize("path", ["masked", "sorted"])
+def test_attend_hidden_rows_gradients(path: str) -> None:
+    """The blockwise single-query attention over hidden layers, one masked block, and blocks of
+    1 to 4 rows per agent-step (counts spanning several blocks): its
+    hand-written backward passes torch's gradcheck for every input; its weights are not
+    differentiable, each head's summing to 1 per agent-step, 0 on ignored rows; its values and
+    gradients equal the plain ops', also when the rows need no gradient (the learner's rows are
+    data)."""
     from rllib_ff.modules import agent
 
-    monkeypatch.setattr(agent, "ATTEND_BLOCK", block)
     torch.manual_seed(0)
-    m, r, f, heads, d, k = 5, 4, 3, 2, 3, 6
+    m, f, heads, d, k = 7, 3, 2, 3, 6
+    if path == "masked":
+        blocks = [(m, 4)]
+        ignore = torch.rand(m, 4) > 0.5
+        ignore[:, 0] = False
+    else:
+        blocks, ignore = [(2, 1), (1, 2), (2, 3), (1, 3), (1, 4)], None
+    p = sum(n * c for n, c in blocks)
     inputs = [
         torch.randn(*shape, dtype=torch.float64, requires_grad=True)
-        for shape in ((m, r, f), (f, k), (m, heads, d), (heads, d, k), (heads, d, k))
+        for shape in ((p, f), (f, k), (m, heads, d), (heads, d, k), (heads, d, k))
     ]
-    ignore = torch.rand(m, r) > 0.5
-    ignore[:, 0] = False
 
-    def fused(*xs):
-        return agent._AttendHiddenRows.apply(*xs, ignore, 0.7)
+    def fused(*xs, keep_weights=False):
+        return agent._AttendHiddenRows.apply(*xs, blocks, ignore, 0.7, keep_weights)
 
     torch.autograd.gradcheck(lambda *xs: fused(*xs)[0], inputs)
-    values, weights = fused(*inputs)
+    values, weights = fused(*inputs, keep_weights=True)
     assert not weights.requires_grad
-    assert (weights[ignore.unsqueeze(1).expand_as(weights)] == 0).all()
-    torch.testing.assert_close(values, _plain_attend_hidden_rows(*inputs, ignore, 0.7))
+    assert weights.shape == (p, heads)
+    if ignore is not None:
+        assert (weights.view(m, 4, heads)[ignore] == 0).all()
+    step = torch.cat([torch.full((n * c,), i) for i, (n, c) in enumerate(blocks)])  # block of each row
+    for i, (n, c) in enumerate(blocks):
+        per_step = weights[step == i].view(n, c, heads).sum(1)
+        torch.testing.assert_close(per_step, torch.ones(n, heads, dtype=torch.float64))
+    assert fused(*inputs)[1].numel() == 0  # weights only when asked for
+    torch.testing.assert_close(values, _plain_attend_hidden_rows(*inputs, blocks, ignore, 0.7))
     data = [inputs[0].detach(), *inputs[1:]]
     got = torch.autograd.grad(fused(*data)[0].square().sum(), data[1:])
-    want = torch.autograd.grad(_plain_attend_hidden_rows(*data, ignore, 0.7).square().sum(), data[1:])
+    want = torch.autograd.grad(_plain_attend_hidden_rows(*data, blocks, ignore, 0.7).square().sum(), data[1:])
     for g, w in zip(got, want, strict=True):
         torch.testing.assert_close(g, w)
+
+
+def test_attend_layout_packs_attended_rows_in_blocks_of_equal_counts(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Large batches: agent-steps sorted by attended-row count, only attended rows packed, agent-step
+    after agent-step, blocks of one count each and at most ATTEND_ROWS rows (one agent-step when
+    it has more); small batches: one masked block of the rows any agent-step attends, in order."""
+    from rllib_ff.modules import agent
+
+    monkeypatch.setattr(agent, "ATTEND_MASKED_MAX", 3)
+    monkeypatch.setattr(agent, "ATTEND_ROWS", 4)
+    attend = torch.tensor(
+        [[1, 0, 1, 0, 0], [1, 1, 1, 0, 0], [1, 0, 0, 0, 0], [1, 0, 1, 0, 0], [1, 1, 1, 1, 1]], dtype=torch.bool
+    )
+    order, flat, blocks, ignore = agent._attend_layout(attend)
+    assert ignore is None
+    assert order.tolist() == [2, 0, 3, 1, 4]
+    assert blocks == [(1, 1), (2, 2), (1, 3), (1, 5)]
+    assert flat.tolist() == [10, 0, 2, 15, 17, 5, 6, 7, 20, 21, 22, 23, 24]
+    order, flat, blocks, ignore = agent._attend_layout(attend[:3])
+    assert order is None and blocks == [(3, 3)]
+    assert flat.tolist() == [0, 1, 2, 5, 6, 7, 10, 11, 12]
+    assert ignore.tolist() == [[False, True, False], [False, False, False], [False, True, True]]
 
 
 def test_recorded_attention_weights_are_the_forward_pass_weights() -> None:

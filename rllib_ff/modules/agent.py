@@ -200,9 +200,24 @@ class _MLPEncoder(nn.Module):
         return torch.relu(self.fc(x))
 
 
-#: Agent-steps per block of :class:`_AttendHiddenRows` (8 rows x 128 wide: 1 MiB of float32 hidden
+#: Hidden-layer rows per block of :class:`_AttendHiddenRows` (x 128 wide: 1 MiB of float32 hidden
 #: layers per block, which stay in cache between the ops that read them).
-ATTEND_BLOCK = 256
+ATTEND_ROWS = 2048
+#: Batches of at most this many agent-steps are attended in one block with a mask (acting: a few
+#: agents per step, where sorting them into equal-count blocks would cost more than it saves).
+ATTEND_MASKED_MAX = 256
+
+
+def _inverse(order: torch.Tensor) -> torch.Tensor:
+    """The inverse of the permutation ``order``."""
+    return torch.empty_like(order).scatter_(0, order, torch.arange(len(order), device=order.device))
+
+
+def _softmax_last(scores: torch.Tensor) -> torch.Tensor:
+    """``torch.softmax(scores, -1)`` in place, for a short last axis (the rows of one agent-step),
+    where torch's kernel is ~3x slower than these three vectorised ops."""
+    scores = scores.sub_(scores.amax(-1, keepdim=True)).exp_()
+    return scores.div_(scores.sum(-1, keepdim=True))
 
 
 class _AttendHiddenRows(torch.autograd.Function):
@@ -210,16 +225,21 @@ class _AttendHiddenRows(torch.autograd.Function):
     projections, blockwise, storing nothing row-sized or hidden-wide:
 
     ``hidden = relu(rows @ w_first)``, ``u = q W_k2`` (per head), ``weights = softmax(u . hidden^T
-    * scale, ignored rows -inf)``, ``values = (weights @ hidden) W_v2^T`` (per head), per agent-step.
+    * scale)`` over the agent-step's rows, ``values = (weights @ hidden) W_v2^T`` (per head).
 
-    ``rows [M, R, F]``, ``w_first [F, K]``, ``q [M, heads, d]``, ``w_k2, w_v2 [heads, d, K]``,
-    ``ignore [M, R]`` -> ``(values [M, heads, d], weights [M, heads, R])``. The same values and
-    gradients as autograd through the plain ops, computed :data:`ATTEND_BLOCK` agent-steps at a
-    time: each block's ``[block, R, K]`` hidden layers and ``[block, heads, K]`` folded queries and
-    contexts are made, used and dropped while in cache, and the backward makes them again (small
-    GEMMs) instead of reading stored ``[M, R, K]`` / ``[M, heads, K]`` tensors back from memory:
-    on the 2-core machine the update is bound by memory traffic over those tensors, not by
-    arithmetic. The weights are for analysis only (not differentiable).
+    ``rows [P, F]`` are the attended rows of all agent-steps, packed: block after block, each block
+    ``(n, c)`` holding ``n`` agent-steps of ``c`` rows each (``n * c`` rows, agent-step after
+    agent-step; ``M`` = the blocks' ``n`` summed); ``w_first [F, K]``; ``q [M, heads, d]`` the
+    agent-steps' queries in the same order; ``w_k2, w_v2 [heads, d, K]``; ``ignore [M, c]`` bool
+    (one block only) marks rows that get no weight, None when every row counts. Returns ``(values
+    [M, heads, d], weights)``: with ``keep_weights`` ``weights [P, heads]``, each packed row's
+    weight per head (for analysis: not differentiable), else empty.
+
+    The same values and gradients as autograd through the plain ops. Each block's ``[n, c, K]``
+    hidden layers and ``[n, heads, K]`` folded queries and contexts are made, used and dropped while
+    in cache (blocks of about :data:`ATTEND_ROWS` rows), and the backward makes them again (small
+    GEMMs) instead of reading stored ones back from memory: on a 2-core CPU the update is bound by
+    memory traffic over those tensors, not by arithmetic.
     """
 
     @staticmethod
@@ -230,26 +250,35 @@ class _AttendHiddenRows(torch.autograd.Function):
         q: torch.Tensor,
         w_k2: torch.Tensor,
         w_v2: torch.Tensor,
-        ignore: torch.Tensor,
+        blocks: Sequence[tuple[int, int]],
+        ignore: torch.Tensor | None,
         scale: float,
+        keep_weights: bool,
     ) -> Any:
-        values, blocks = [], []
-        for lo in range(0, max(ignore.shape[0], 1), ATTEND_BLOCK):  # one (empty) block for M = 0
-            hi = lo + ATTEND_BLOCK
-            hidden = (rows[lo:hi] @ w_first).relu_()
-            u = torch.einsum("mhd,hdk->mhk", q[lo:hi], w_k2)
+        values, weights = [], []
+        lo = p = 0
+        for n, c in blocks:
+            hidden = (rows[p : p + n * c].view(n, c, -1) @ w_first).relu_()
+            u = torch.einsum("mhd,hdk->mhk", q[lo : lo + n], w_k2)
             scores = torch.bmm(u, hidden.transpose(1, 2)).mul_(scale)
-            blocks.append(torch.softmax(scores.masked_fill_(ignore[lo:hi, None, :], float("-inf")), dim=-1))
-            values.append(torch.einsum("mhk,hdk->mhd", torch.bmm(blocks[-1], hidden), w_v2))
-        weights = torch.cat(blocks)
-        ctx.save_for_backward(rows, w_first, q, w_k2, w_v2, weights)
-        ctx.scale = scale
-        ctx.mark_non_differentiable(weights)
-        return torch.cat(values), weights
+            if ignore is not None:
+                scores.masked_fill_(ignore[:, None, :], float("-inf"))
+            weights.append(_softmax_last(scores))
+            values.append(torch.einsum("mhk,hdk->mhd", torch.bmm(weights[-1], hidden), w_v2))
+            lo, p = lo + n, p + n * c
+        values = torch.cat(values) if values else q.new_zeros(q.shape[0], *w_v2.shape[:2])
+        ctx.save_for_backward(rows, w_first, q, w_k2, w_v2)
+        ctx.blocks, ctx.weights, ctx.scale = blocks, weights, scale
+        if keep_weights and weights:
+            flat = torch.cat([w.transpose(1, 2).reshape(-1, w.shape[1]) for w in weights])
+        else:
+            flat = q.new_zeros(0)
+        ctx.mark_non_differentiable(flat)
+        return values, flat
 
     @staticmethod
     def backward(ctx: Any, d_values: torch.Tensor, _d_weights: Any) -> Any:
-        rows, w_first, q, w_k2, w_v2, weights = ctx.saved_tensors
+        rows, w_first, q, w_k2, w_v2 = ctx.saved_tensors
         need = ctx.needs_input_grad[:5]
         d_rows: list[torch.Tensor] = []
         d_q: list[torch.Tensor] = []
@@ -257,9 +286,10 @@ class _AttendHiddenRows(torch.autograd.Function):
         d_k2 = torch.zeros_like(w_k2) if need[3] else None
         d_v2 = torch.zeros_like(w_v2) if need[4] else None
         d_values = d_values.contiguous()
-        for lo in range(0, max(rows.shape[0], 1), ATTEND_BLOCK):
-            hi = lo + ATTEND_BLOCK
-            r, w, dv, qq = rows[lo:hi], weights[lo:hi], d_values[lo:hi], q[lo:hi]
+        lo = p = 0
+        for (n, c), w in zip(ctx.blocks, ctx.weights, strict=True):
+            r, dv, qq = rows[p : p + n * c].view(n, c, -1), d_values[lo : lo + n], q[lo : lo + n]
+            lo, p = lo + n, p + n * c
             hidden = (r @ w_first).relu_()
             if d_v2 is not None:
                 d_v2 += torch.einsum("mhd,mhk->hdk", dv, torch.bmm(w, hidden))
@@ -283,16 +313,49 @@ class _AttendHiddenRows(torch.autograd.Function):
             if d_w is not None:
                 d_w.addmm_(r.reshape(-1, r.shape[-1]).T, d_hidden)
             if need[0]:
-                d_rows.append((d_hidden @ w_first.T).view(r.shape))
+                d_rows.append(d_hidden @ w_first.T)
         return (
-            torch.cat(d_rows) if need[0] else None,
+            (torch.cat(d_rows) if d_rows else torch.zeros_like(rows)) if need[0] else None,
             d_w,
-            torch.cat(d_q) if need[2] else None,
+            (torch.cat(d_q) if d_q else torch.zeros_like(q)) if need[2] else None,
             d_k2,
             d_v2,
             None,
             None,
+            None,
+            None,
         )
+
+
+def _attend_layout(
+    attend: torch.Tensor,
+) -> tuple[torch.Tensor | None, torch.Tensor, list[tuple[int, int]], torch.Tensor | None]:
+    """How :class:`_AttendHiddenRows` walks the rows of a batch, ``attend [M, E]`` bool (the rows
+    each agent-step attends): ``(order, flat, blocks, ignore)``, ``flat`` indexing the ``M * E``
+    rows in packed order.
+
+    Large batches are sorted by their number of attended rows (stable; ``order [M]``: agent-step
+    at each sorted position) and packed without the other rows, agent-step after agent-step, in
+    blocks of equal counts: every row of a block is attended, so no work is spent on ignored rows
+    and no mask is needed (``ignore`` None). Small batches (:data:`ATTEND_MASKED_MAX` agent-steps
+    or fewer) keep their order (``order`` None) and the rows any of them attends (at least row 0),
+    in one block with ``ignore [M, rows]``.
+    """
+    m, e = attend.shape
+    if m <= ATTEND_MASKED_MAX:
+        keep = attend.any(0)
+        keep[0] = True
+        cols = torch.nonzero(keep).squeeze(1)
+        flat = (torch.arange(m, device=attend.device)[:, None] * e + cols).reshape(-1)
+        return None, flat, [(m, len(cols))], ~attend.index_select(1, cols)
+    count = attend.sum(1)
+    order = torch.argsort(count, stable=True)
+    step, row = torch.nonzero(attend.index_select(0, order), as_tuple=True)
+    blocks = []
+    for c, n in enumerate(torch.bincount(count, minlength=e + 1).tolist()):
+        per_block = max(1, ATTEND_ROWS // max(c, 1))
+        blocks += [(min(per_block, n - lo), c) for lo in range(0, n, per_block)]
+    return order, order.index_select(0, step) * e + row, blocks, None
 
 
 class _AttentionEncoder(nn.Module):
@@ -316,74 +379,98 @@ class _AttentionEncoder(nn.Module):
     weights: torch.Tensor | None = None
 
     def forward(self, entities: torch.Tensor, mask: torch.Tensor, last_action: torch.Tensor) -> torch.Tensor:
-        lead = entities.shape[:-2]
-        n_rows = full_rows = entities.shape[-2]
-        # Zero absent rows (a fill, not a product: junk, even inf/nan, in padding never leaks through).
-        absent = ~mask.unsqueeze(-1)
-        rows = entities.masked_fill(absent, 0.0)
-        if self.relative:
-            tail = rows[..., -self.relative :]
-            rows = torch.cat([rows, (tail - tail[..., :1, :]).masked_fill_(absent, 0.0)], dim=-1)
-        # A constant-1 column carries the first Linear's bias inside its matmul (no bias copy into,
-        # and no bias-gradient sum over, the [rows, K] output).
-        rows = torch.cat([rows, rows.new_ones(*rows.shape[:-1], 1)], dim=-1)
-        rows = rows.reshape(-1, n_rows, rows.shape[-1])
-        ignore = ~mask.reshape(-1, n_rows)
+        lead, (e, f) = entities.shape[:-2], entities.shape[-2:]
+        ent, msk = entities.reshape(-1, e, f), mask.reshape(-1, e)
+        attend = msk.clone()
         # The own row always counts as present (also guards all-padding learner rows against NaN).
-        ignore[:, 0] = False
-        # Rows no query attends (slots beyond the domain's entities; in-domain MPEv2 Spread
-        # attends 8 of 14) are dropped: they would get softmax weight exactly 0 everywhere.
-        cols = torch.nonzero(~ignore.all(0)).squeeze(1)
-        if len(cols) < n_rows:
-            rows, ignore, n_rows = rows.index_select(1, cols), ignore.index_select(1, cols), len(cols)
-        first, _, second = self.token
+        attend[:, 0] = True
+        # Only the rows an agent-step attends are encoded (in-domain MPEv2 Spread: 6 of 14 on
+        # average), packed; see _attend_layout.
+        order, flat, blocks, ignore = _attend_layout(attend)
+        # Zero absent rows (a fill, not a product: junk, even inf/nan, in padding never leaks through).
+        absent = ~msk.reshape(-1).index_select(0, flat).unsqueeze(1)
+        rows = ent.reshape(-1, f).index_select(0, flat).masked_fill_(absent, 0.0)
+        own = ent[:, 0].masked_fill(~msk[:, :1], 0.0)
+        last_action = last_action.reshape(own.shape[0], -1)
+        k = self.relative
+        # The last k columns relative to the own row's as well (the own row's own: 0), and a
+        # constant-1 column that carries the first Linear's bias inside its matmul (no bias copy
+        # into, and no bias-gradient sum over, the [rows, K] output).
+        rows = [rows]
+        own = [own]
+        if k:
+            tail = own[0][:, -k:].index_select(0, torch.div(flat, e, rounding_mode="floor"))
+            rows.append((rows[0][:, -k:] - tail).masked_fill_(absent, 0.0))
+            own.append(own[0].new_zeros(own[0].shape[0], k))
+        if order is not None:
+            # Everything per agent-step is computed in the rows' (sorted) order, from the narrow
+            # inputs; only the output is put back (permuting [M, heads, d] queries and values
+            # instead cost ~2 ms each in an update).
+            own = [o.index_select(0, order) for o in own]
+            last_action = last_action.index_select(0, order)
+        rows = torch.cat([*rows, rows[0].new_ones(rows[0].shape[0], 1)], dim=-1)
+        own = torch.cat([*own, own[0].new_ones(own[0].shape[0], 1)], dim=-1)
+        first = self.token[0]
         # Built [in + 1, K] contiguous, not as the transpose of a [K, in + 1] matrix: autograd gives
         # a weight gradient the layout of the weight, and as a transpose it is ``d_hidden^T @ rows``,
         # a [K, rows] x [rows, in + 1] product that MKL runs ~13x slower than ``rows^T @ d_hidden``
         # on an AVX2 CPU (measured 146 against 11 ms for 82,720 rows).
         w_first = torch.cat([first.weight.T, first.bias.unsqueeze(0)], dim=0)
-        # The own token in full (it is the query and goes to the fc layer) ...
-        own = second(torch.relu(rows[:, 0] @ w_first))
-        # ... but of every row only the hidden layer, inside the attention: the token's second
-        # Linear is folded into the attention's key and value projections (see
-        # _own_query_attention). Ignored rows get one too (cheaper than picking the attended rows
-        # out and back); their softmax weight is exactly 0, so it changes neither output nor gradient.
-        att, weights = self._own_query_attention(own, rows, w_first, ignore)
+        # The own row's hidden layer; its token (the second Linear of it) is never formed: that
+        # Linear is folded into the query projection and into fc (see _own_query_attention).
+        own_hidden = torch.relu(own @ w_first)
+        x, weights = self._own_query_attention(own_hidden, rows, w_first, blocks, ignore, last_action)
+        if order is not None:
+            x = x.index_select(0, _inverse(order))
         if self.record_weights:
-            full = weights.new_zeros(*weights.shape[:-1], full_rows).index_copy(-1, cols, weights.detach())
-            self.weights = full.reshape(*lead, *full.shape[1:])
-        x = torch.cat([att, own, last_action.reshape(-1, last_action.shape[-1])], dim=-1)
-        return torch.relu(self.fc(x)).reshape(*lead, -1)
+            per_row = weights.new_zeros(attend.numel(), weights.shape[-1]).index_copy_(0, flat, weights.detach())
+            self.weights = per_row.view(*lead, e, -1).transpose(-1, -2)  # [*lead, heads, E]
+        return x.reshape(*lead, -1)
 
     def _own_query_attention(
-        self, own: torch.Tensor, rows: torch.Tensor, w_first: torch.Tensor, ignore: torch.Tensor
+        self,
+        own_hidden: torch.Tensor,
+        rows: torch.Tensor,
+        w_first: torch.Tensor,
+        blocks: Sequence[tuple[int, int]],
+        ignore: torch.Tensor | None,
+        last_action: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``self.attn(own, tokens, tokens, key_padding_mask=ignore)`` for the single query ``own``
-        (the own token, ``[M, K]``) over the tokens ``token(row) = W2 hidden + b2`` of the rows,
-        whose hidden layers are ``hidden = relu(rows @ w_first)`` (``rows [M, R, F + 1]`` with the
-        bias column; ``W2, b2``: the token MLP's second Linear); and its per-head weights
-        ``[M, heads, rows]``.
+        """``relu(fc(concat(attn(own, tokens, tokens), own, last_action)))`` for the single query
+        ``own = W2 own_hidden + b2`` (the own token; ``own_hidden [M, K]``) over the tokens
+        ``token(row) = W2 hidden + b2`` of the attended rows, whose hidden layers are ``relu(rows @
+        w_first)`` (``rows [P, F + 1]`` with the bias column, packed in ``blocks`` as
+        :func:`_attend_layout` says, in the order of ``own_hidden`` and ``last_action``; ``W2,
+        b2``: the token MLP's second Linear); and the rows' per-head weights ``[P, heads]`` when
+        recording.
 
         Same parameters and result as ``nn.MultiheadAttention`` on the tokens, cheaper for one
-        query: no key, value or second-layer token is computed per row. The key projection and
-        ``W2`` are folded into the query (``q . W_k (W2 h + b2) = (q W_k W2) . h + q W_k b2``, the
-        last term and the key bias add the same score to every row and cancel in the softmax);
-        the value projection and ``W2`` are applied after the weighted sum of hidden layers (the
-        weights sum to 1, so ``W_v b2 + b_v`` passes as is).
+        query: no token, key or value is computed per row. The key projection and ``W2`` are
+        folded into the query (``q . W_k (W2 h + b2) = (q W_k W2) . h + q W_k b2``; the last term
+        and the key bias add the same score to every row and cancel in the softmax); the value
+        projection and ``W2`` are applied after the weighted sum of hidden layers (the weights sum
+        to 1, so ``W_v b2 + b_v`` passes as is); ``W2`` is folded into the query projection, and
+        the output projection and ``W2`` into ``fc``'s weights (linear maps of the same vectors).
         """
-        attn = self.attn
-        m, hid = own.shape
+        attn, fc, second = self.attn, self.fc, self.token[2]
+        m, hid = own_hidden.shape
         heads = attn.num_heads
         d = hid // heads
-        second = self.token[2]
         w_q, w_k, w_v = attn.in_proj_weight.split(hid)
         b_q, _, b_v = attn.in_proj_bias.split(hid)
-        q = (own @ w_q.T + b_q).view(m, heads, d)
+        q = torch.addmm(w_q @ second.bias + b_q, own_hidden, (w_q @ second.weight).T).view(m, heads, d)
         w_k2 = (w_k @ second.weight).view(heads, d, -1)  # [heads, d, K]: keys of hidden layers
         w_v2 = (w_v @ second.weight).view(heads, d, -1)  # values of hidden layers
-        b_v2 = (w_v @ second.bias + b_v).view(heads, d)
-        values, weights = _AttendHiddenRows.apply(rows, w_first, q, w_k2, w_v2, ignore, 1.0 / math.sqrt(d))
-        return attn.out_proj((values + b_v2).reshape(m, hid)), weights
+        values, weights = _AttendHiddenRows.apply(
+            rows, w_first, q, w_k2, w_v2, blocks, ignore, 1.0 / math.sqrt(d), self.record_weights
+        )
+        # fc of the concatenation, as a sum of three products (no [M, 2K + A] copy).
+        f_att, f_own, f_act = fc.weight.split([hid, hid, fc.weight.shape[1] - 2 * hid], dim=1)
+        w_out = attn.out_proj.weight
+        b_fc = fc.bias + f_att @ (w_out @ (w_v @ second.bias + b_v) + attn.out_proj.bias) + f_own @ second.bias
+        x = torch.addmm(b_fc, values.reshape(m, hid), (f_att @ w_out).T)
+        x.addmm_(own_hidden, (f_own @ second.weight).T).addmm_(last_action, f_act.T)
+        return torch.relu(x), weights
 
 
 class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI):
