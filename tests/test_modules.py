@@ -534,14 +534,14 @@ def test_attention_encoder_equals_its_plain_reference(relative: int, attend_path
         torch.testing.assert_close(grads[k], ref_grads[k], rtol=1e-5, atol=1e-6)
 
 
-def _plain_attend_hidden_rows(rows, w_first, q, w_k2, w_v2, blocks, ignore, scale):
+def _plain_attend_hidden_rows(rows, w_first, q, w_k2, w_v2, blocks, ignore):
     """What :class:`_AttendHiddenRows` computes, written with plain differentiable ops."""
     values = []
     lo = p = 0
     for n, c in blocks:
         hidden = torch.relu(rows[p : p + n * c].view(n, c, -1) @ w_first)
         u = torch.einsum("mhd,hdk->mhk", q[lo : lo + n], w_k2)
-        scores = u @ hidden.transpose(1, 2) * scale
+        scores = u @ hidden.transpose(1, 2)
         if ignore is not None:
             scores = scores.masked_fill(ignore[:, None], float("-inf"))
         values.append(torch.einsum("mhk,hdk->mhd", torch.softmax(scores, -1) @ hidden, w_v2))
@@ -574,7 +574,7 @@ def test_attend_hidden_rows_gradients(path: str) -> None:
     ]
 
     def fused(*xs, keep_weights=False):
-        return agent._AttendHiddenRows.apply(*xs, blocks, ignore, 0.7, keep_weights)
+        return agent._AttendHiddenRows.apply(*xs, blocks, ignore, keep_weights)
 
     torch.autograd.gradcheck(lambda *xs: fused(*xs)[0], inputs)
     values, weights = fused(*inputs, keep_weights=True)
@@ -587,10 +587,10 @@ def test_attend_hidden_rows_gradients(path: str) -> None:
         per_step = weights[step == i].view(n, c, heads).sum(1)
         torch.testing.assert_close(per_step, torch.ones(n, heads, dtype=torch.float64))
     assert fused(*inputs)[1].numel() == 0  # weights only when asked for
-    torch.testing.assert_close(values, _plain_attend_hidden_rows(*inputs, blocks, ignore, 0.7))
+    torch.testing.assert_close(values, _plain_attend_hidden_rows(*inputs, blocks, ignore))
     data = [inputs[0].detach(), *inputs[1:]]
     got = torch.autograd.grad(fused(*data)[0].square().sum(), data[1:])
-    want = torch.autograd.grad(_plain_attend_hidden_rows(*data, blocks, ignore, 0.7).square().sum(), data[1:])
+    want = torch.autograd.grad(_plain_attend_hidden_rows(*data, blocks, ignore).square().sum(), data[1:])
     for g, w in zip(got, want, strict=True):
         torch.testing.assert_close(g, w)
 

@@ -224,22 +224,26 @@ class _AttendHiddenRows(torch.autograd.Function):
     """Single-query attention over the rows' token hidden layers with folded key and value
     projections, blockwise, storing nothing row-sized or hidden-wide:
 
-    ``hidden = relu(rows @ w_first)``, ``u = q W_k2`` (per head), ``weights = softmax(u . hidden^T
-    * scale)`` over the agent-step's rows, ``values = (weights @ hidden) W_v2^T`` (per head).
+    ``hidden = relu(rows @ w_first)``, ``u = q W_k2`` (per head), ``weights = softmax(u .
+    hidden^T)`` over the agent-step's rows, ``values = (weights @ hidden) W_v2^T`` (per head).
 
     ``rows [P, F]`` are the attended rows of all agent-steps, packed: block after block, each block
     ``(n, c)`` holding ``n`` agent-steps of ``c`` rows each (``n * c`` rows, agent-step after
     agent-step; ``M`` = the blocks' ``n`` summed); ``w_first [F, K]``; ``q [M, heads, d]`` the
-    agent-steps' queries in the same order; ``w_k2, w_v2 [heads, d, K]``; ``ignore [M, c]`` bool
-    (one block only) marks rows that get no weight, None when every row counts. Returns ``(values
-    [M, heads, d], weights)``: with ``keep_weights`` ``weights [P, heads]``, each packed row's
-    weight per head (for analysis: not differentiable), else empty.
+    agent-steps' queries in the same order; ``w_k2, w_v2 [heads, d, K]`` (the score scale folded
+    into ``w_k2``); ``ignore [M, c]`` bool (one block only) marks rows that get no weight, None when
+    every row counts. Returns ``(values [M, heads, d], weights)``: with ``keep_weights``
+    ``weights [P, heads]``, each packed row's weight per head (for analysis: not differentiable),
+    else empty.
 
     The same values and gradients as autograd through the plain ops. Each block's ``[n, c, K]``
     hidden layers and ``[n, heads, K]`` folded queries and contexts are made, used and dropped while
     in cache (blocks of about :data:`ATTEND_ROWS` rows), and the backward makes them again (small
     GEMMs) instead of reading stored ones back from memory: on a 2-core CPU the update is bound by
-    memory traffic over those tensors, not by arithmetic.
+    memory traffic over those tensors, not by arithmetic. The backward pairs its products so that
+    each runs once per block: ``[d_context | u]`` from ``[d_values | q]`` and ``[W_v2 | W_k2]``,
+    ``[context | d_u]`` from ``[weights | d_scores]`` and the hidden layers, the hidden layers'
+    gradient from both pairs, and ``[d_W_v2 | d_W_k2]`` from the first pair's inputs and the second.
     """
 
     @staticmethod
@@ -252,23 +256,25 @@ class _AttendHiddenRows(torch.autograd.Function):
         w_v2: torch.Tensor,
         blocks: Sequence[tuple[int, int]],
         ignore: torch.Tensor | None,
-        scale: float,
         keep_weights: bool,
     ) -> Any:
+        q_heads = q.transpose(0, 1)  # [heads, M, d]: per-head products are plain batched GEMMs
+        w_v2_t = w_v2.transpose(1, 2)
         values, weights = [], []
         lo = p = 0
         for n, c in blocks:
             hidden = (rows[p : p + n * c].view(n, c, -1) @ w_first).relu_()
-            u = torch.einsum("mhd,hdk->mhk", q[lo : lo + n], w_k2)
-            scores = torch.bmm(u, hidden.transpose(1, 2)).mul_(scale)
+            u = torch.bmm(q_heads[:, lo : lo + n], w_k2).transpose(0, 1)  # [n, heads, K]
+            scores = torch.bmm(u, hidden.transpose(1, 2))
             if ignore is not None:
                 scores.masked_fill_(ignore[:, None, :], float("-inf"))
             weights.append(_softmax_last(scores))
-            values.append(torch.einsum("mhk,hdk->mhd", torch.bmm(weights[-1], hidden), w_v2))
+            context = torch.bmm(weights[-1], hidden).transpose(0, 1)  # [heads, n, K]
+            values.append(torch.bmm(context, w_v2_t).transpose(0, 1))
             lo, p = lo + n, p + n * c
         values = torch.cat(values) if values else q.new_zeros(q.shape[0], *w_v2.shape[:2])
         ctx.save_for_backward(rows, w_first, q, w_k2, w_v2)
-        ctx.blocks, ctx.weights, ctx.scale = blocks, weights, scale
+        ctx.blocks, ctx.weights = blocks, weights
         if keep_weights and weights:
             flat = torch.cat([w.transpose(1, 2).reshape(-1, w.shape[1]) for w in weights])
         else:
@@ -279,48 +285,46 @@ class _AttendHiddenRows(torch.autograd.Function):
     @staticmethod
     def backward(ctx: Any, d_values: torch.Tensor, _d_weights: Any) -> Any:
         rows, w_first, q, w_k2, w_v2 = ctx.saved_tensors
-        need = ctx.needs_input_grad[:5]
+        need_rows, need_first, need_q, need_k2, need_v2 = ctx.needs_input_grad[:5]
+        heads = w_v2.shape[0]
+        pair_in = torch.cat([d_values.transpose(0, 1), q.transpose(0, 1)])  # [2 heads, M, d]
+        w_vk = torch.cat([w_v2, w_k2])  # [2 heads, d, K]
+        w_k2_t = w_k2.transpose(1, 2)
         d_rows: list[torch.Tensor] = []
         d_q: list[torch.Tensor] = []
-        d_w = torch.zeros_like(w_first) if need[1] else None
-        d_k2 = torch.zeros_like(w_k2) if need[3] else None
-        d_v2 = torch.zeros_like(w_v2) if need[4] else None
-        d_values = d_values.contiguous()
+        d_w = torch.zeros_like(w_first) if need_first else None
+        d_vk = torch.zeros_like(w_vk) if need_k2 or need_v2 else None
         lo = p = 0
         for (n, c), w in zip(ctx.blocks, ctx.weights, strict=True):
-            r, dv, qq = rows[p : p + n * c].view(n, c, -1), d_values[lo : lo + n], q[lo : lo + n]
+            r, x = rows[p : p + n * c].view(n, c, -1), pair_in[:, lo : lo + n]
             lo, p = lo + n, p + n * c
             hidden = (r @ w_first).relu_()
-            if d_v2 is not None:
-                d_v2 += torch.einsum("mhd,mhk->hdk", dv, torch.bmm(w, hidden))
-            d_context = torch.einsum("mhd,hdk->mhk", dv, w_v2)
-            d_weights = torch.bmm(d_context, hidden.transpose(1, 2))
+            d_context_u = torch.bmm(x, w_vk).transpose(0, 1)  # [n, 2 heads, K]: d_context | u
+            d_weights = torch.bmm(d_context_u[:, :heads], hidden.transpose(1, 2))
             d_scores = w * (d_weights - (d_weights * w).sum(-1, keepdim=True))  # softmax backward
-            d_scores.mul_(ctx.scale)
-            if need[2] or d_k2 is not None:
-                d_u = torch.bmm(d_scores, hidden)
-                if need[2]:
-                    d_q.append(torch.einsum("mhk,hdk->mhd", d_u, w_k2))
-                if d_k2 is not None:
-                    d_k2 += torch.einsum("mhd,mhk->hdk", qq, d_u)
-            if not (need[0] or need[1]):
+            w_d_scores = torch.cat([w, d_scores], 1)  # [n, 2 heads, c]
+            if d_vk is not None or need_q:
+                context_d_u = torch.bmm(w_d_scores, hidden)  # [n, 2 heads, K]: context | d_u
+                if d_vk is not None:
+                    d_vk.baddbmm_(x.transpose(1, 2), context_d_u.transpose(0, 1))
+                if need_q:
+                    d_q.append(torch.bmm(context_d_u[:, heads:].transpose(0, 1), w_k2_t).transpose(0, 1))
+            if not (need_rows or need_first):
                 continue
-            # Both uses of the hidden layers (scores and context) in one buffer, then relu's
+            # Both uses of the hidden layers (scores and context) in one product, then relu's
             # backward (threshold_backward: ~30x faster here than a masked_fill with a bool mask).
-            u = torch.einsum("mhd,hdk->mhk", qq, w_k2)
-            d_hidden = torch.bmm(w.transpose(1, 2), d_context).baddbmm_(d_scores.transpose(1, 2), u)
+            d_hidden = torch.bmm(w_d_scores.transpose(1, 2), d_context_u)
             d_hidden = torch.ops.aten.threshold_backward(d_hidden, hidden, 0.0).reshape(-1, hidden.shape[-1])
             if d_w is not None:
                 d_w.addmm_(r.reshape(-1, r.shape[-1]).T, d_hidden)
-            if need[0]:
+            if need_rows:
                 d_rows.append(d_hidden @ w_first.T)
         return (
-            (torch.cat(d_rows) if d_rows else torch.zeros_like(rows)) if need[0] else None,
+            (torch.cat(d_rows) if d_rows else torch.zeros_like(rows)) if need_rows else None,
             d_w,
-            (torch.cat(d_q) if d_q else torch.zeros_like(q)) if need[2] else None,
-            d_k2,
-            d_v2,
-            None,
+            (torch.cat(d_q) if d_q else torch.zeros_like(q)) if need_q else None,
+            d_vk[heads:] if need_k2 else None,
+            d_vk[:heads] if need_v2 else None,
             None,
             None,
             None,
@@ -459,11 +463,10 @@ class _AttentionEncoder(nn.Module):
         w_q, w_k, w_v = attn.in_proj_weight.split(hid)
         b_q, _, b_v = attn.in_proj_bias.split(hid)
         q = torch.addmm(w_q @ second.bias + b_q, own_hidden, (w_q @ second.weight).T).view(m, heads, d)
-        w_k2 = (w_k @ second.weight).view(heads, d, -1)  # [heads, d, K]: keys of hidden layers
-        w_v2 = (w_v @ second.weight).view(heads, d, -1)  # values of hidden layers
-        values, weights = _AttendHiddenRows.apply(
-            rows, w_first, q, w_k2, w_v2, blocks, ignore, 1.0 / math.sqrt(d), self.record_weights
-        )
+        # [heads, d, K]: keys (with the score scale) and values of hidden layers.
+        w_k2 = (w_k @ second.weight).view(heads, d, -1) * (1.0 / math.sqrt(d))
+        w_v2 = (w_v @ second.weight).view(heads, d, -1)
+        values, weights = _AttendHiddenRows.apply(rows, w_first, q, w_k2, w_v2, blocks, ignore, self.record_weights)
         # fc of the concatenation, as a sum of three products (no [M, 2K + A] copy).
         f_att, f_own, f_act = fc.weight.split([hid, hid, fc.weight.shape[1] - 2 * hid], dim=1)
         w_out = attn.out_proj.weight
