@@ -47,11 +47,14 @@ Networks
   ``concat(attention output, own token, last_action) -> Linear(rnn_input_dim) -> ReLU -> GRUCell(
   rnn_hidden_dim) -> Linear(A)``. No parameter depends on ``E``, so one module runs with any
   number of entities. Computed so that, per row, only the token MLP's hidden layer is
-  evaluated: its second Linear and the key and value projections are folded into the single
-  query (exact up to float rounding; see ``_AttentionEncoder._own_query_attention``), rows no
-  query of the batch attends are left out, and the rows' hidden layers are made, used and dropped
-  in blocks of ``ATTEND_BLOCK`` agent-steps, never stored: the backward makes them again
-  (``_AttendHiddenRows``; on a 2-core CPU the update is bound by memory traffic, not arithmetic).
+  evaluated and only for the rows the agent-step attends: the token's second Linear and the key
+  and value projections are folded into the single query, and the output projection into ``fc``
+  (exact up to float rounding; see ``_AttentionEncoder._own_query_attention``); learner batches
+  are sorted by their agent-steps' number of attended rows, so that every block of
+  ``_AttendHiddenRows`` holds agent-steps of one count and no ignored row (``_attend_layout``);
+  and the rows' hidden layers are made, used and dropped block by block, never stored: the
+  backward makes them again (on a 2-core CPU the update is bound by memory traffic, not
+  arithmetic).
 
 Batches
 -------
@@ -400,20 +403,19 @@ class _AttentionEncoder(nn.Module):
         # The last k columns relative to the own row's as well (the own row's own: 0), and a
         # constant-1 column that carries the first Linear's bias inside its matmul (no bias copy
         # into, and no bias-gradient sum over, the [rows, K] output).
-        rows = [rows]
-        own = [own]
+        row_parts, own_parts = [rows], [own]
         if k:
-            tail = own[0][:, -k:].index_select(0, torch.div(flat, e, rounding_mode="floor"))
-            rows.append((rows[0][:, -k:] - tail).masked_fill_(absent, 0.0))
-            own.append(own[0].new_zeros(own[0].shape[0], k))
+            tail = own[:, -k:].index_select(0, torch.div(flat, e, rounding_mode="floor"))
+            row_parts.append((rows[:, -k:] - tail).masked_fill_(absent, 0.0))
+            own_parts.append(own.new_zeros(own.shape[0], k))
         if order is not None:
             # Everything per agent-step is computed in the rows' (sorted) order, from the narrow
             # inputs; only the output is put back (permuting [M, heads, d] queries and values
             # instead cost ~2 ms each in an update).
-            own = [o.index_select(0, order) for o in own]
+            own_parts = [o.index_select(0, order) for o in own_parts]
             last_action = last_action.index_select(0, order)
-        rows = torch.cat([*rows, rows[0].new_ones(rows[0].shape[0], 1)], dim=-1)
-        own = torch.cat([*own, own[0].new_ones(own[0].shape[0], 1)], dim=-1)
+        rows = torch.cat([*row_parts, rows.new_ones(rows.shape[0], 1)], dim=-1)
+        own = torch.cat([*own_parts, own.new_ones(own.shape[0], 1)], dim=-1)
         first = self.token[0]
         # Built [in + 1, K] contiguous, not as the transpose of a [K, in + 1] matrix: autograd gives
         # a weight gradient the layout of the weight, and as a transpose it is ``d_hidden^T @ rows``,
