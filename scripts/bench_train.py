@@ -63,9 +63,15 @@ iteration, as configured), on ``ray.init(num_cpus=2, include_dashboard=False)``.
   per-piece connector timer, at every env step; not the untimed final pass over done episodes;
   measured directly, so it does not depend on run-to-run noise). ``--repeats N`` runs the methods ``N`` times
   in rotation and reports medians (and each repeat's overhead): single windows vary by a few %.
+  FlickerFusion trains on its own reset compositions (the reference code's weights, more agents
+  per episode than the uniform draw of the other methods), and the learner's work grows with the
+  agent-steps it unrolls, so the overhead is also printed per agent step; ``--compositions
+  flicker_fusion`` (or ``uniform``) gives every method's training envs the same weights instead,
+  which measures what FlickerFusion itself adds on the same episodes.
 
 Usage: ``.venv/bin/python scripts/bench_train.py [--env spread] [--set KEY=VALUE ...] [--seconds 60]
-[--warmup-iters 5] [--methods qmix_mlp qmix_attention] [--repeats 1] [--full-replay] [--quick]``.
+[--warmup-iters 5] [--methods qmix_mlp qmix_attention] [--repeats 1] [--full-replay]
+[--compositions own|uniform|flicker_fusion] [--quick]``.
 Use an otherwise idle machine: the header prints the load average at the start.
 """
 
@@ -94,6 +100,8 @@ TARGETS: dict[tuple[str, str], tuple[float, float]] = {
     ("tag", "mlp"): (2000.0, 2500.0),
 }
 DEFAULT_SECONDS = 60.0
+#: ``--compositions`` default: every method's training envs keep the method's own reset weights.
+OWN_COMPOSITIONS = "own"
 QUICK_SECONDS = 10.0
 
 #: Benchmarked methods, one row each: (method of ``rllib_ff.configs.METHODS``, baseline method or
@@ -429,6 +437,19 @@ def fill_replay(replay: Any) -> int:
     return max(missing, 0)
 
 
+def training_config(env: str, method: str, overrides: dict[str, Any], compositions: str = OWN_COMPOSITIONS) -> Any:
+    """The benchmarked config: ``build_config``'s, with ``compositions`` (unless
+    :data:`OWN_COMPOSITIONS`) as every training env's ``composition_weights``."""
+    from rllib_ff.experiment import build_config
+
+    config = build_config(env, method, seed=SEED, overrides=overrides)
+    if compositions != OWN_COMPOSITIONS:
+        # Set explicitly, so FlickerFusion's own training weights (added at validation only when
+        # unset) do not apply: every method trains on the same episode distribution.
+        config.environment(env_config={**config.env_config, "composition_weights": compositions})
+    return config
+
+
 def bench_method(
     method: str,
     baseline: str | None,
@@ -439,10 +460,9 @@ def bench_method(
     warmup_iters: int,
     full_replay: bool,
     log: Callable,
+    compositions: str = OWN_COMPOSITIONS,
 ) -> Result:
-    from rllib_ff.experiment import build_config
-
-    config = build_config(env, method, seed=SEED, overrides=overrides)
+    config = training_config(env, method, overrides, compositions)
     if config.num_env_runners != 1:
         raise RuntimeError(f"expected num_env_runners=1, got {config.num_env_runners}")
     episodes = int(config.episodes_per_sample)
@@ -461,7 +481,8 @@ def bench_method(
         f"num_env_runners={config.num_env_runners}, {config.num_envs_per_env_runner} envs/runner, "
         f"{config.episodes_per_sample} episodes/iteration, train_batch_size={config.train_batch_size} episodes, "
         f"{config.num_updates_per_iteration} update(s)/iteration, replay capacity {res.replay_capacity} episodes, "
-        f"overlap_sampling={res.overlap}"
+        f"overlap_sampling={res.overlap}, training compositions "
+        f"{config.env_config.get('composition_weights', OWN_COMPOSITIONS)}"
     )
     t0 = time.perf_counter()
     algo = config.build_algo()
@@ -720,6 +741,7 @@ def parse_set(items: Sequence[str]) -> dict[str, Any]:
 
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     import mpev2
+    from mpev2.domains import COMPOSITION_WEIGHTS
 
     from rllib_ff.configs import METHODS
 
@@ -742,6 +764,13 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     )
     p.add_argument("--quick", action="store_true", help=f"tiny run: {QUICK_SECONDS:g} s windows")
     p.add_argument("--repeats", type=int, default=1, help="run the methods this many times in rotation; report medians")
+    p.add_argument(
+        "--compositions",
+        default=OWN_COMPOSITIONS,
+        choices=[OWN_COMPOSITIONS, *COMPOSITION_WEIGHTS],
+        help="reset-composition weights of every method's training envs (default: each method's own; "
+        "FlickerFusion's are the reference's weights)",
+    )
     args = p.parse_args(argv)
     if args.seconds is None:
         args.seconds = QUICK_SECONDS if args.quick else DEFAULT_SECONDS
@@ -787,6 +816,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         seconds=args.seconds,
                         warmup_iters=args.warmup_iters,
                         full_replay=args.full_replay,
+                        compositions=args.compositions,
                         log=log,
                     )
                 )

@@ -141,10 +141,35 @@ def test_agent_steps_of_a_result() -> None:
 
 @pytest.mark.parametrize(
     "argv",
-    [["--repeats", "0"], ["--seconds", "0"], ["--methods", "qmix_gru"], ["--env", "pong"], ["--set", "lr"]],
+    [
+        ["--repeats", "0"],
+        ["--seconds", "0"],
+        ["--methods", "qmix_gru"],
+        ["--env", "pong"],
+        ["--set", "lr"],
+        ["--compositions", "mixed"],
+    ],
 )
 def test_bad_arguments_are_refused(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit):
         load_bench_train().parse_args(argv)
     err = capsys.readouterr().err
     assert argv[0] in err or "invalid choice" in err, err
+
+
+@pytest.mark.parametrize("compositions", ["own", "uniform", "flicker_fusion"])
+def test_compositions_give_every_method_the_same_training_weights(compositions: str) -> None:
+    """``--compositions own`` keeps each method's training reset weights (FlickerFusion: the
+    reference's, set at validation; QMIX: uniform, the env's default); a scheme applies to every
+    method, FlickerFusion included."""
+    bench = load_bench_train()
+    assert bench.parse_args(["--compositions", compositions]).compositions == compositions
+    weights = {}
+    for method in ("qmix_mlp", "ff_mlp"):
+        config = bench.training_config("spread", method, {}, compositions)
+        config.validate()
+        weights[method] = config.env_config.get("composition_weights", "uniform")
+    if compositions == "own":
+        assert weights == {"qmix_mlp": "uniform", "ff_mlp": "flicker_fusion"}
+    else:
+        assert weights == {"qmix_mlp": compositions, "ff_mlp": compositions}
