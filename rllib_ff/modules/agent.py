@@ -106,7 +106,7 @@ modules and from ``get_state(inference_only=True)`` (``InferenceOnlyAPI``).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -206,14 +206,23 @@ class _MLPEncoder(nn.Module):
 #: Hidden-layer rows per block of :class:`_AttendHiddenRows` (x 128 wide: 1 MiB of float32 hidden
 #: layers per block, which stay in cache between the ops that read them).
 ATTEND_ROWS = 2048
-#: Batches of at most this many agent-steps are attended in one block with a mask (acting: a few
-#: agents per step, where sorting them into equal-count blocks would cost more than it saves).
+#: Batches of at most this many agent-steps are attended in one block with a mask, and their query
+#: and fc layers are applied one by one instead of folded (acting: a few agents per step, where
+#: sorting them into equal-count blocks, or folding weights, would cost more than it saves).
 ATTEND_MASKED_MAX = 256
 
 
 def _inverse(order: torch.Tensor) -> torch.Tensor:
     """The inverse of the permutation ``order``."""
     return torch.empty_like(order).scatter_(0, order, torch.arange(len(order), device=order.device))
+
+
+def _block_spans(rows: torch.Tensor, blocks: Sequence[tuple[int, int]]) -> Iterator[tuple[int, int, torch.Tensor]]:
+    """``(first agent-step, n, rows [n, c, F])`` of every block ``(n, c)`` of packed ``rows [P, F]``."""
+    lo = p = 0
+    for n, c in blocks:
+        yield lo, n, rows[p : p + n * c].view(n, c, -1)
+        lo, p = lo + n, p + n * c
 
 
 def _softmax_last(scores: torch.Tensor) -> torch.Tensor:
@@ -264,9 +273,8 @@ class _AttendHiddenRows(torch.autograd.Function):
         q_heads = q.transpose(0, 1)  # [heads, M, d]: per-head products are plain batched GEMMs
         w_v2_t = w_v2.transpose(1, 2)
         values, weights = [], []
-        lo = p = 0
-        for n, c in blocks:
-            hidden = (rows[p : p + n * c].view(n, c, -1) @ w_first).relu_()
+        for lo, n, r in _block_spans(rows, blocks):
+            hidden = (r @ w_first).relu_()
             u = torch.bmm(q_heads[:, lo : lo + n], w_k2).transpose(0, 1)  # [n, heads, K]
             scores = torch.bmm(u, hidden.transpose(1, 2))
             if ignore is not None:
@@ -274,7 +282,6 @@ class _AttendHiddenRows(torch.autograd.Function):
             weights.append(_softmax_last(scores))
             context = torch.bmm(weights[-1], hidden).transpose(0, 1)  # [heads, n, K]
             values.append(torch.bmm(context, w_v2_t).transpose(0, 1))
-            lo, p = lo + n, p + n * c
         values = torch.cat(values) if values else q.new_zeros(q.shape[0], *w_v2.shape[:2])
         ctx.save_for_backward(rows, w_first, q, w_k2, w_v2)
         ctx.blocks, ctx.weights = blocks, weights
@@ -297,10 +304,8 @@ class _AttendHiddenRows(torch.autograd.Function):
         d_q: list[torch.Tensor] = []
         d_w = torch.zeros_like(w_first) if need_first else None
         d_vk = torch.zeros_like(w_vk) if need_k2 or need_v2 else None
-        lo = p = 0
-        for (n, c), w in zip(ctx.blocks, ctx.weights, strict=True):
-            r, x = rows[p : p + n * c].view(n, c, -1), pair_in[:, lo : lo + n]
-            lo, p = lo + n, p + n * c
+        for (lo, n, r), w in zip(_block_spans(rows, ctx.blocks), ctx.weights, strict=True):
+            x = pair_in[:, lo : lo + n]
             hidden = (r @ w_first).relu_()
             d_context_u = torch.bmm(x, w_vk).transpose(0, 1)  # [n, 2 heads, K]: d_context | u
             d_weights = torch.bmm(d_context_u[:, :heads], hidden.transpose(1, 2))
@@ -464,16 +469,30 @@ class _AttentionEncoder(nn.Module):
         d = hid // heads
         w_q, w_k, w_v = attn.in_proj_weight.split(hid)
         b_q, _, b_v = attn.in_proj_bias.split(hid)
-        q = torch.addmm(w_q @ second.bias + b_q, own_hidden, (w_q @ second.weight).T).view(m, heads, d)
+        # Folding W2 into the query and fc costs a few [K, K] products per call: it pays for learner
+        # batches, not for the few agent-steps of acting, which apply the layers one by one.
+        fold = m > ATTEND_MASKED_MAX
+        if fold:
+            q = torch.addmm(w_q @ second.bias + b_q, own_hidden, (w_q @ second.weight).T)
+        else:
+            own = second(own_hidden)
+            q = torch.addmm(b_q, own, w_q.T)
         # [heads, d, K]: keys (with the score scale) and values of hidden layers.
         w_k2 = (w_k @ second.weight).view(heads, d, -1) * (1.0 / math.sqrt(d))
         w_v2 = (w_v @ second.weight).view(heads, d, -1)
-        values, weights = _AttendHiddenRows.apply(rows, w_first, q, w_k2, w_v2, blocks, ignore, self.record_weights)
+        values, weights = _AttendHiddenRows.apply(
+            rows, w_first, q.view(m, heads, d), w_k2, w_v2, blocks, ignore, self.record_weights
+        )
+        values = values.reshape(m, hid)
+        b_v2 = w_v @ second.bias + b_v
+        if not fold:
+            att = attn.out_proj(values + b_v2)
+            return torch.relu(fc(torch.cat([att, own, last_action], dim=-1))), weights
         # fc of the concatenation, as a sum of three products (no [M, 2K + A] copy).
         f_att, f_own, f_act = fc.weight.split([hid, hid, fc.weight.shape[1] - 2 * hid], dim=1)
         w_out = attn.out_proj.weight
-        b_fc = fc.bias + f_att @ (w_out @ (w_v @ second.bias + b_v) + attn.out_proj.bias) + f_own @ second.bias
-        x = torch.addmm(b_fc, values.reshape(m, hid), (f_att @ w_out).T)
+        b_fc = fc.bias + f_att @ (w_out @ b_v2 + attn.out_proj.bias) + f_own @ second.bias
+        x = torch.addmm(b_fc, values, (f_att @ w_out).T)
         x.addmm_(own_hidden, (f_own @ second.weight).T).addmm_(last_action, f_act.T)
         return torch.relu(x), weights
 
