@@ -48,8 +48,9 @@ Networks
   rnn_hidden_dim) -> Linear(A)``. No parameter depends on ``E``, so one module runs with any
   number of entities. Computed so that, per row, only the token MLP's hidden layer is
   evaluated and only for the rows the agent-step attends: the token's second Linear and the key
-  and value projections are folded into the single query, and the output projection into ``fc``
-  (exact up to float rounding; see ``_AttentionEncoder._own_query_attention``); learner batches
+  and value projections are folded into the single query, and (for learner batches) the output
+  projection into ``fc`` (exact up to float rounding; see
+  ``_AttentionEncoder._own_query_attention``); learner batches
   are sorted by their agent-steps' number of attended rows, so that every block of
   ``_AttendHiddenRows`` holds agent-steps of one count and no ignored row (``_attend_layout``);
   and the rows' hidden layers are made, used and dropped block by block, never stored: the
@@ -460,8 +461,9 @@ class _AttentionEncoder(nn.Module):
         folded into the query (``q . W_k (W2 h + b2) = (q W_k W2) . h + q W_k b2``; the last term
         and the key bias add the same score to every row and cancel in the softmax); the value
         projection and ``W2`` are applied after the weighted sum of hidden layers (the weights sum
-        to 1, so ``W_v b2 + b_v`` passes as is); ``W2`` is folded into the query projection, and
-        the output projection and ``W2`` into ``fc``'s weights (linear maps of the same vectors).
+        to 1, so ``W_v b2 + b_v`` passes as is). For learner batches ``W2`` is also folded into the
+        query projection, and the output projection and ``W2`` into ``fc``'s weights (linear maps
+        of the same vectors); acting batches apply those layers one by one.
         """
         attn, fc, second = self.attn, self.fc, self.token[2]
         m, hid = own_hidden.shape
