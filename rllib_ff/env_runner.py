@@ -180,11 +180,28 @@ class AgentOrderEpisode(MultiAgentEpisode):
 
     @override(MultiAgentEpisode)
     def get_agents_to_act(self) -> KeysView:
-        return dict.fromkeys(a for a in self.get_observations(-1) if not self.agent_episodes[a].is_done).keys()
+        agents = self.agent_episodes
+        return dict.fromkeys(a for a in self._stepped() if not agents[a].is_done).keys()
 
     @override(MultiAgentEpisode)
     def get_agents_that_stepped(self) -> KeysView:
-        return dict.fromkeys(self.get_observations(-1)).keys()
+        return dict.fromkeys(self._stepped()).keys()
+
+    def _stepped(self) -> list:
+        """The agents with an observation at the last env step, in ``agent_episodes`` order: the keys of
+        RLlib's ``get_observations(-1)``, read from the env-to-agent step map instead of gathering
+        every observation (a tenth of a Tag sample). RLlib appends one entry per env step to every
+        agent's map, ``SKIP_ENV_TS_TAG`` where the agent has no observation, so the agent stepped
+        iff its map's last entry is not that tag."""
+        skip, maps = self.SKIP_ENV_TS_TAG, self.env_t_to_agent_t
+        stepped = []
+        for aid in self.agent_episodes:
+            buf = maps.get(aid)  # .get: the map is a defaultdict, indexing would add an entry
+            if buf is None or buf.finalized or not len(buf.data):
+                return list(self.get_observations(-1))  # not a sampling-time episode: RLlib's way
+            if buf.data[-1] != skip:
+                stepped.append(aid)
+        return stepped
 
     @property
     @override(MultiAgentEpisode)

@@ -458,3 +458,39 @@ def test_agent_order_episode_sets_are_rllibs_in_env_order() -> None:
         assert list(ours) == [a for a in ids[:3] if a in theirs]  # the env's order
     assert ep.agent_ids == rllib.agent_ids.fget(ep) and list(ep.agent_ids) == ids
     assert ep.get_agents_to_act() - {ids[0]} == set(ids[2:3])  # still a Set
+
+
+def test_agent_order_episode_sets_follow_entering_and_leaving_agents_across_cuts() -> None:
+    """The agent sets read from the env-to-agent step map equal RLlib's (gathered observations) at
+    every step of real MPEv2 episodes in which agents enter and leave, before and after ``cut``."""
+    from ray.rllib.env.multi_agent_episode import MultiAgentEpisode
+
+    from rllib_ff.env_runner import AgentOrderEpisode
+
+    domain = mpev2.Domain("enter_leave", {"agent": (2, 3), "target": 3}, intra={"agent": 2}, leave={"agent": 1})
+    rng = np.random.default_rng(0)
+    rllib = MultiAgentEpisode
+    checked = 0
+    for seed in range(4):
+        env = mpev2.MPEv2Env({"env": "spread", "domain": domain})
+        obs, infos = env.reset(seed=seed)
+        ep = AgentOrderEpisode()
+        ep.add_env_reset(observations=obs, infos=infos)
+        seen_absent = False
+        while not ep.is_done:
+            for name in ("get_agents_to_act", "get_agents_that_stepped"):
+                ours, theirs = getattr(ep, name)(), getattr(rllib, name)(ep)
+                assert ours == theirs, (name, ep.env_t)
+                assert list(ours) == [a for a in ep.agent_episodes if a in theirs]
+            seen_absent |= len(ep.get_agents_that_stepped()) < len(ep.agent_episodes)
+            checked += 1
+            actions = {a: int(rng.integers(5)) for a in ep.get_agents_to_act()}
+            obs, rewards, terms, truncs, infos = env.step(actions)
+            ep.add_env_step(
+                observations=obs, actions=actions, rewards=rewards, infos=infos, terminateds=terms, truncateds=truncs
+            )
+            if ep.env_t % 30 == 0 and not ep.is_done:
+                ep = ep.cut(len_lookback_buffer=1)  # the runner's cut between sample() calls
+                assert isinstance(ep, AgentOrderEpisode)
+        assert seen_absent  # an agent that had entered was absent (left) at some step
+    assert checked > 100
