@@ -702,3 +702,61 @@ def test_qmixer_on_the_first_slots_equals_padded(activation: str) -> None:
         torch.testing.assert_close(p1[k], p2[k], rtol=1e-6, atol=1e-6)
     with pytest.raises(ValueError, match="agents"):
         mixer(torch.randn(2, 5, 8), state)
+
+
+# ---------------------------------------------------------------------- packed GRU (learner unroll)
+def _stepped_gru(x: torch.Tensor, batch_sizes: list[int], cell: torch.nn.GRUCell) -> torch.Tensor:
+    """The definition: ``cell`` stepped through the packed rows, autograd doing the backward."""
+    h = x.new_zeros(batch_sizes[0], cell.hidden_size)
+    outs = []
+    for xi, bs in zip(x.split(batch_sizes), batch_sizes, strict=True):
+        h = cell(xi, h[:bs])
+        outs.append(h)
+    return torch.cat(outs)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("batch_sizes", [[6, 6, 5, 3, 3, 1], [4], [3, 1, 1, 1]])
+def test_packed_gru_equals_the_stepped_cell(dtype: torch.dtype, batch_sizes: list[int]) -> None:
+    from rllib_ff.modules.packed_gru import packed_gru
+
+    torch.manual_seed(0)
+    cell = torch.nn.GRUCell(7, 5).to(dtype)
+    with torch.no_grad():  # biases large enough that a dropped or misplaced one shows
+        cell.bias_ih.normal_()
+        cell.bias_hh.normal_()
+    x = torch.randn(sum(batch_sizes), 7, dtype=dtype, requires_grad=True)
+    weight = torch.randn(sum(batch_sizes), 5, dtype=dtype)  # a loss that reads every output
+    outs, grads = [], []
+    for fn in (_stepped_gru, packed_gru):
+        x.grad = None
+        cell.zero_grad()
+        out = fn(x, batch_sizes, cell)
+        (out * weight).sum().backward()
+        outs.append(out.detach())
+        grads.append({"x": x.grad.clone(), **{k: p.grad.clone() for k, p in cell.named_parameters()}})
+    tol = {"rtol": 1e-12, "atol": 1e-12} if dtype == torch.float64 else {"rtol": 1e-5, "atol": 1e-6}
+    torch.testing.assert_close(outs[1], outs[0], **tol)
+    assert grads[1].keys() == grads[0].keys()
+    for k in grads[0]:
+        torch.testing.assert_close(grads[1][k], grads[0][k], **tol, msg=lambda m, k=k: f"{k}: {m}")
+        if k != "weight_hh" or len(batch_sizes) > 1:  # one step: h = 0, so W_hh gets no gradient
+            assert grads[0][k].abs().sum() > 0, k  # sanity: every gradient is exercised
+
+
+def test_packed_gru_gradcheck_and_bad_input() -> None:
+    from rllib_ff.modules.packed_gru import _PackedGRU, packed_gru
+
+    torch.manual_seed(1)
+    cell = torch.nn.GRUCell(3, 2).double()
+    x = torch.randn(6, 3, dtype=torch.float64, requires_grad=True)
+    params = [p.detach().clone().requires_grad_() for p in (cell.weight_ih, cell.bias_ih, cell.weight_hh, cell.bias_hh)]
+    for sizes in ([3, 2, 1], [6], [2, 2, 1, 1]):
+        assert torch.autograd.gradcheck(lambda x, *ps, s=sizes: _PackedGRU.apply(x, *ps, s), (x, *params))
+    assert packed_gru(torch.zeros(0, 3, dtype=torch.float64), [], cell).shape == (0, 2)
+    with pytest.raises(ValueError, match="sum"):
+        packed_gru(x, [3, 2], cell)
+    with pytest.raises(ValueError, match="non-increasing"):
+        packed_gru(x, [2, 3, 1], cell)
+    with pytest.raises(ValueError, match="biases"):
+        packed_gru(x.float(), [3, 2, 1], torch.nn.GRUCell(3, 2, bias=False))

@@ -72,7 +72,10 @@ Batches
   the ``batch_sizes[1]`` sequences still running, ...). Returns ``QF_PREDS [M, A]``. Nothing is
   computed for steps outside a sequence, and at step ``t`` the GRU runs on the ``batch_sizes[t]``
   sequences that last that long, so a learner that packs only the steps agents are present
-  skips the absent ones (a third of the GRU work in in-domain MPEv2 batches).
+  skips the absent ones (a third of the GRU work in in-domain MPEv2 batches). With autograd
+  recording (the learner's live pass) the GRU cell is stepped by
+  :func:`rllib_ff.modules.packed_gru.packed_gru`, whose hand-written backward does a fraction of
+  autograd's per-step ops; the target pass (no gradient) steps the cell itself.
 - ``compute_q_values_imagined_packed(obs, batch_sizes, in_group)`` (REFIL's learner, attention
   only): packed like the above, plus ``in_group [M, E]`` bool (the row's entity shares the agent's
   random group). Returns ``{QF_PREDS, QF_PREDS_IN, QF_PREDS_OUT}``, each ``[M, A]``: the full view
@@ -123,6 +126,7 @@ from ray.rllib.utils.typing import NetworkType
 from torch import nn
 
 from rllib_ff.contract import check_n_train
+from rllib_ff.modules.packed_gru import packed_gru
 
 __all__ = [
     "BACKBONES",
@@ -631,6 +635,9 @@ class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI
             raise ValueError(f"packed obs have {x.shape[0]} rows, {copies} x batch_sizes sum to {copies * m}")
         x = x.reshape(copies, m, x.shape[-1])
         gru = nets["gru"]
+        if copies == 1 and torch.is_grad_enabled():
+            # The learner's live pass: the hand-written backward of rllib_ff.modules.packed_gru.
+            return nets["head"](packed_gru(x[0], batch_sizes, gru)).unsqueeze(0)
         h = x.new_zeros(copies, batch_sizes[0] if batch_sizes else 0, self.hidden_dim)
         hs = []
         # split, not slicing: one backward cat instead of a zero-filled [M, H] per step.
