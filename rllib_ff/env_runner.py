@@ -66,7 +66,9 @@ RLlib's runner logs six metric values per agent at every env step of every sub-e
 in plain dicts and logs each total once at the end of every ``sample()`` (the same sums, so the
 same results). An env whose ``fresh_observations`` attribute is true (it returns new arrays at
 every step and never changes them afterwards; MPEv2 does) is stepped without the vector env's
-defensive deep copy of every observation.
+defensive deep copy of every observation. RLlib's seeding turns torch's deterministic algorithms
+on, and with them a NaN fill of every new tensor; the runner turns that fill off
+(:mod:`rllib_ff.torch_settings`).
 
 Use it with ``config.env_runners(env_runner_cls=FreshEpisodeEnvRunner)`` (``QMIXConfig`` and the
 PPO baseline set it by default). It needs a multi-agent config, like RLlib's runner.
@@ -94,6 +96,8 @@ from ray.rllib.utils.metrics import (
     NUM_MODULE_STEPS_SAMPLED,
     NUM_MODULE_STEPS_SAMPLED_LIFETIME,
 )
+
+from rllib_ff.torch_settings import skip_empty_tensor_fill
 
 #: Key of the reset-seed state in the runner's ``get_state()`` (and so in checkpoints).
 RESET_SEEDS_STATE = "reset_seeds"
@@ -227,7 +231,8 @@ class FreshEpisodeEnvRunner(MultiAgentEnvRunner):
         self._reset_origin = 0
         self._reset_counts: list[int] = []
         self._sampled = _SampledCounts()
-        super().__init__(config=config, **kwargs)
+        super().__init__(config=config, **kwargs)  # seeds torch: deterministic algorithms on
+        skip_empty_tensor_fill()  # but no NaN fill of every new tensor (rllib_ff.torch_settings)
         self._reseed_connectors()
 
     @override(MultiAgentEnvRunner)

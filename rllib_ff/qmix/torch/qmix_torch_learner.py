@@ -27,7 +27,8 @@ those only the steps an agent is present (each (episode, slot) span packed from 
 step, longest first); the update is GEMM-bound on CPU, so skipping absent steps (a third of
 an in-domain MPEv2 batch) is what saves time. Building the learner raises the process's glibc
 malloc thresholds so that each update reuses the previous one's memory
-(:mod:`rllib_ff.qmix.torch.allocator`).
+(:mod:`rllib_ff.qmix.torch.allocator`), and turns off torch's NaN fill of new tensors that
+RLlib's seeding switches on (:mod:`rllib_ff.torch_settings`).
 """
 
 from __future__ import annotations
@@ -56,6 +57,7 @@ from rllib_ff.qmix.constants import (
 from rllib_ff.qmix.episodes import EpisodeCols as C
 from rllib_ff.qmix.qmix_learner import QMIXLearner
 from rllib_ff.qmix.torch.allocator import keep_freed_memory
+from rllib_ff.torch_settings import skip_empty_tensor_fill
 
 
 class QMIXTorchLearner(QMIXLearner, TorchLearner):
@@ -72,6 +74,9 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
         # Updates free and re-allocate the same large tensors: keep them in the heap instead of
         # page-faulting them in again every update (see rllib_ff.qmix.torch.allocator).
         keep_freed_memory()
+        # RLlib's seeding turned deterministic algorithms on, which NaN-fills every new empty
+        # tensor; the update writes its buffers before reading them (rllib_ff.torch_settings).
+        skip_empty_tensor_fill()
 
     @override(TorchLearner)
     def configure_optimizers_for_module(self, module_id: str, config=None) -> None:
