@@ -1,4 +1,4 @@
-"""Env-to-module connector pieces (FlickerFusion's entity dropout)."""
+"""Connector pieces: FlickerFusion's entity dropout (env to module), a linear-time unbatching (module to env)."""
 
 from rllib_ff.connectors.entity_dropout import (
     MODES,
@@ -11,6 +11,7 @@ from rllib_ff.connectors.entity_dropout import (
     mpev2_count_caps,
     mpev2_intra_max,
 )
+from rllib_ff.connectors.unbatch import UnbatchToIndividualItems
 
 __all__ = [
     "MODES",
@@ -18,6 +19,7 @@ __all__ = [
     "DropoutLayout",
     "EntityDropout",
     "EntityDropoutTransform",
+    "UnbatchToIndividualItems",
     "drop_entities",
     "entity_dropout_obs_transform",
     "mpev2_count_caps",

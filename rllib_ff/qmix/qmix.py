@@ -63,6 +63,7 @@ import numpy as np
 from ray._common.deprecation import DEPRECATED_VALUE
 from ray.rllib.algorithms.algorithm import Algorithm
 from ray.rllib.algorithms.algorithm_config import AlgorithmConfig, NotProvided
+from ray.rllib.connectors.module_to_env.unbatch_to_individual_items import UnBatchToIndividualItems
 from ray.rllib.core import COMPONENT_ENV_RUNNER
 from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
 from ray.rllib.core.rl_module.rl_module import RLModuleSpec
@@ -82,6 +83,7 @@ from ray.rllib.utils.metrics import (
 )
 
 from rllib_ff.connectors.entity_dropout import MODES, TRAIN_DRAWS
+from rllib_ff.connectors.unbatch import UnbatchToIndividualItems
 from rllib_ff.contract import EnvInfo, check_spaces, evaluation_env_config, inspect_env, make_env
 from rllib_ff.env_runner import FreshEpisodeEnvRunner, root_entropy, sync_reset_seeds
 from rllib_ff.flicker_fusion import MODEL_CONFIG_KEY, SETTINGS, FlickerFusionSpec
@@ -295,6 +297,16 @@ class QMIXConfig(AlgorithmConfig):
             # default pieces then batch (so replay holds exactly the dropped view).
             # The runner's env gives its domain's intra_max (the "without DA" evaluation rule's range).
             pipeline.prepend(spec.connector(env, seed=self.seed, type_names=self.env_info().type_names))
+        return pipeline
+
+    @override(AlgorithmConfig)
+    def build_module_to_env_connector(self, env: Any = None, spaces: Any = None) -> Any:
+        pipeline = super().build_module_to_env_connector(env=env, spaces=spaces)
+        # RLlib's piece searches the episode list per item and column; ours gives the same batch in
+        # linear time (rllib_ff.connectors.unbatch).
+        if any(type(c) is UnBatchToIndividualItems for c in pipeline.connectors):
+            pipeline.insert_before(UnBatchToIndividualItems, UnbatchToIndividualItems())
+            pipeline.remove(UnBatchToIndividualItems)
         return pipeline
 
     def _add_flicker_fusion_env_config(self) -> None:
