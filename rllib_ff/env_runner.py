@@ -77,6 +77,7 @@ PPO baseline set it by default). It needs a multi-agent config, like RLlib's run
 from __future__ import annotations
 
 import functools
+import threading
 from collections.abc import Callable, Collection, KeysView
 from typing import Any
 
@@ -173,8 +174,14 @@ class _SampledCounts:
         self.__init__()
 
 
+#: Set while an :class:`AgentOrderEpisode` adds an env step (per thread: env runners step their
+#: episodes in one thread, but nothing here relies on that).
+_ADDING_STEP = threading.local()
+
+
 class AgentOrderEpisode(MultiAgentEpisode):
-    """A ``MultiAgentEpisode`` whose agent sets iterate in the env's order, not the hash seed's.
+    """A ``MultiAgentEpisode`` whose agent sets iterate in the env's order, not the hash seed's, and whose
+    ``add_env_step`` does not re-validate the agent episodes it did not change.
 
     The same agents as RLlib's ``set`` results, as ``dict`` key views: these are ``Set`` objects (``in``,
     ``len``, ``-``, ``&``, ``|``) that iterate in insertion order (see "Agent order" in the module
@@ -211,6 +218,22 @@ class AgentOrderEpisode(MultiAgentEpisode):
     @override(MultiAgentEpisode)
     def agent_ids(self) -> KeysView:
         return dict.fromkeys(self.agent_episodes).keys()
+
+    @override(MultiAgentEpisode)
+    def add_env_step(self, *args: Any, **kwargs: Any) -> None:
+        # RLlib's add_env_step ends by validating every agent's episode, although each agent episode
+        # this step changed has just validated itself (SingleAgentEpisode.add_env_step /
+        # add_env_reset) and the others did not change: skip that repeat (~6% of a Tag sample).
+        _ADDING_STEP.active = True
+        try:
+            super().add_env_step(*args, **kwargs)
+        finally:
+            _ADDING_STEP.active = False
+
+    @override(MultiAgentEpisode)
+    def validate(self) -> None:
+        if not getattr(_ADDING_STEP, "active", False):
+            super().validate()
 
     @override(MultiAgentEpisode)
     def cut(self, len_lookback_buffer: int = 0) -> AgentOrderEpisode:

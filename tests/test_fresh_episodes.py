@@ -462,7 +462,8 @@ def test_agent_order_episode_sets_are_rllibs_in_env_order() -> None:
 
 def test_agent_order_episode_sets_follow_entering_and_leaving_agents_across_cuts() -> None:
     """The agent sets read from the env-to-agent step map equal RLlib's (gathered observations) at
-    every step of real MPEv2 episodes in which agents enter and leave, before and after ``cut``."""
+    every step of real MPEv2 episodes in which agents enter and leave, before and after ``cut``; the
+    episodes pass RLlib's full validation after every step, which still catches a bad one."""
     from ray.rllib.env.multi_agent_episode import MultiAgentEpisode
 
     from rllib_ff.env_runner import AgentOrderEpisode
@@ -489,8 +490,13 @@ def test_agent_order_episode_sets_follow_entering_and_leaving_agents_across_cuts
             ep.add_env_step(
                 observations=obs, actions=actions, rewards=rewards, infos=infos, terminateds=terms, truncateds=truncs
             )
+            ep.validate()  # outside add_env_step, the full check of every agent episode
             if ep.env_t % 30 == 0 and not ep.is_done:
                 ep = ep.cut(len_lookback_buffer=1)  # the runner's cut between sample() calls
                 assert isinstance(ep, AgentOrderEpisode)
         assert seen_absent  # an agent that had entered was absent (left) at some step
     assert checked > 100
+    some = next(iter(ep.agent_episodes.values()))
+    some.rewards.append(0.0)  # one reward too many: validate() must still catch it
+    with pytest.raises(AssertionError):
+        ep.validate()
