@@ -760,3 +760,56 @@ def test_packed_gru_gradcheck_and_bad_input() -> None:
         packed_gru(x, [2, 3, 1], cell)
     with pytest.raises(ValueError, match="biases"):
         packed_gru(x.float(), [3, 2, 1], torch.nn.GRUCell(3, 2, bias=False))
+
+
+@pytest.mark.parametrize("batch_sizes", [[6, 6, 5, 3, 3, 1], [4]])
+def test_packed_gru_with_frozen_steps_both_cells(batch_sizes: list[int]) -> None:
+    """The frozen cell's output is the stepped frozen cell's, with no gradient; the live cell's output
+    and gradients are packed_gru's alone."""
+    from rllib_ff.modules.packed_gru import packed_gru_with_frozen
+
+    torch.manual_seed(2)
+    cell, frozen = torch.nn.GRUCell(7, 5).double(), torch.nn.GRUCell(7, 5).double()
+    frozen.requires_grad_(False)
+    m = sum(batch_sizes)
+    x = torch.randn(m, 7, dtype=torch.float64, requires_grad=True)
+    x_frozen = torch.randn(m, 7, dtype=torch.float64)
+    weight = torch.randn(m, 5, dtype=torch.float64)
+    out, out_frozen = packed_gru_with_frozen(x, batch_sizes, cell, x_frozen, frozen)
+    assert not out_frozen.requires_grad
+    torch.testing.assert_close(out_frozen, _stepped_gru(x_frozen, batch_sizes, frozen), rtol=1e-12, atol=1e-12)
+    (out * weight).sum().backward()
+    got = {"x": x.grad.clone(), **{k: p.grad.clone() for k, p in cell.named_parameters()}}
+    x.grad = None
+    cell.zero_grad()
+    ref = _stepped_gru(x, batch_sizes, cell)
+    (ref * weight).sum().backward()
+    torch.testing.assert_close(out.detach(), ref.detach(), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(got["x"], x.grad, rtol=1e-12, atol=1e-12)
+    for k, p in cell.named_parameters():
+        torch.testing.assert_close(got[k], p.grad, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="must not require gradients"):
+        packed_gru_with_frozen(x, batch_sizes, cell, x_frozen, torch.nn.GRUCell(7, 5).double())
+    with pytest.raises(ValueError, match="frozen cell is 7 -> 4"):
+        packed_gru_with_frozen(x, batch_sizes, cell, x_frozen, torch.nn.GRUCell(7, 4).double().requires_grad_(False))
+
+
+@pytest.mark.parametrize("backbone", ["mlp", "attention"])
+def test_packed_q_values_with_target_equal_the_two_passes(backbone: str) -> None:
+    from rllib_ff.modules import QF_TARGET_PREDS
+
+    module = build_agent(backbone)
+    module.make_target_networks()
+    with torch.no_grad():  # targets that differ from the live networks
+        for _, target in module.get_target_network_pairs():
+            for p in target.parameters():
+                p.add_(0.1 * torch.randn_like(p))
+    batch_sizes = [5, 5, 4, 2, 1]
+    obs = {k: v[0] for k, v in random_obs(module, 1, sum(batch_sizes), seed=4).items()}  # [M, ...] rows
+    both = module.compute_q_values_packed_with_target(obs, batch_sizes)
+    live = module.compute_q_values_packed(obs, batch_sizes)[QF_PREDS]
+    target = module.compute_q_values_packed(obs, batch_sizes, target=True)[QF_PREDS]
+    torch.testing.assert_close(both[QF_PREDS], live, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(both[QF_TARGET_PREDS], target, rtol=1e-5, atol=1e-6)
+    assert both[QF_PREDS].requires_grad and not both[QF_TARGET_PREDS].requires_grad
+    assert not torch.allclose(live, target)

@@ -190,6 +190,7 @@ def patch_agent_q(monkeypatch, learner, q_live: np.ndarray, q_target: np.ndarray
         return torch.from_numpy(q_target if target else q_live)[:, :, : b[C.PRESENT].shape[2]]
 
     monkeypatch.setattr(learner, "_agent_q", _agent_q)
+    monkeypatch.setattr(learner, "_agent_q_pair", lambda b: (_agent_q(b, target=False), _agent_q(b, target=True)))
 
 
 def hand_targets(batch: dict[str, np.ndarray], q_live: np.ndarray, q_target: np.ndarray, *, double_q: bool):
@@ -590,7 +591,8 @@ def test_packed_unroll_matches_stepwise_reference(dims, monkeypatch, backbone: s
     short = make_episode(dims, presence(dims, 3, {0: (0, 3), 4: (1, 3), 2: (0, 0)}), terminated=True, seed=12)
     batch = stack_episodes([long, short, long])
     loss, grads = loss_and_grads(learner, batch)
-    monkeypatch.setattr(learner, "_agent_q", learner._agent_q_reference)
+    reference = learner._agent_q_reference
+    monkeypatch.setattr(learner, "_agent_q_pair", lambda b: (reference(b, target=False), reference(b, target=True)))
     ref_loss, ref_grads = loss_and_grads(learner, batch)
     assert loss == pytest.approx(ref_loss, rel=1e-5, abs=1e-5)
     assert grads.keys() == ref_grads.keys()

@@ -76,6 +76,9 @@ Batches
   recording (the learner's live pass) the GRU cell is stepped by
   :func:`rllib_ff.modules.packed_gru.packed_gru`, whose hand-written backward does a fraction of
   autograd's per-step ops; the target pass (no gradient) steps the cell itself.
+- ``compute_q_values_packed_with_target(obs, batch_sizes)`` (the learner): the live and the target
+  network's Q-values of the same packed sequences, ``{QF_PREDS, QF_TARGET_PREDS}``, each ``[M, A]``
+  (the target's without gradient); the two GRU cells step side by side in one unroll.
 - ``compute_q_values_imagined_packed(obs, batch_sizes, in_group)`` (REFIL's learner, attention
   only): packed like the above, plus ``in_group [M, E]`` bool (the row's entity shares the agent's
   random group). Returns ``{QF_PREDS, QF_PREDS_IN, QF_PREDS_OUT}``, each ``[M, A]``: the full view
@@ -126,7 +129,7 @@ from ray.rllib.utils.typing import NetworkType
 from torch import nn
 
 from rllib_ff.contract import check_n_train
-from rllib_ff.modules.packed_gru import packed_gru
+from rllib_ff.modules.packed_gru import packed_gru, packed_gru_with_frozen
 
 __all__ = [
     "BACKBONES",
@@ -134,6 +137,7 @@ __all__ = [
     "QF_PREDS",
     "QF_PREDS_IN",
     "QF_PREDS_OUT",
+    "QF_TARGET_PREDS",
     "RESETS",
     "QMIXAgentModule",
     "imagined_masks",
@@ -143,6 +147,8 @@ __all__ = [
 HIDDEN_STATE = "h"
 #: Optional batch key ``[B, T]`` bool: re-initialise the hidden state before step ``t``.
 RESETS = "resets"
+#: Key of :meth:`QMIXAgentModule.compute_q_values_packed_with_target`: the target network's Q-values.
+QF_TARGET_PREDS = "qf_target_preds"
 #: Keys of :meth:`QMIXAgentModule.compute_q_values_imagined_packed`: REFIL's in-group / out-group Q-values.
 QF_PREDS_IN = "qf_preds_in_group"
 QF_PREDS_OUT = "qf_preds_out_group"
@@ -624,15 +630,26 @@ class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI
         q = nets["head"](torch.stack(hs, dim=1))  # [B, T, A]
         return {QF_PREDS: q, Columns.STATE_OUT: {HIDDEN_STATE: h}}
 
+    @staticmethod
+    def _encode(nets: nn.ModuleDict, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """``nets``' encoder on packed obs rows: ``[M, rnn_input_dim]``."""
+        return nets["encoder"](obs[Keys.ENTITIES].float(), obs[Keys.ENTITY_MASK] != 0, obs[Keys.LAST_ACTION].float())
+
+    @staticmethod
+    def _check_packed(x: torch.Tensor, batch_sizes: Sequence[int], *, copies: int = 1) -> int:
+        """``M = sum(batch_sizes)``; raises if ``x`` does not hold ``copies * M`` rows."""
+        m = sum(batch_sizes)
+        if x.shape[0] != copies * m:
+            raise ValueError(f"packed obs have {x.shape[0]} rows, {copies} x batch_sizes sum to {copies * m}")
+        return m
+
     def _unroll_packed(
         self, nets: nn.ModuleDict, obs: Mapping[str, torch.Tensor], batch_sizes: Sequence[int], *, copies: int = 1
     ) -> torch.Tensor:
         """``[copies, M, A]`` Q-values; obs rows ``[copies * M, ...]`` are ``copies`` stacked packed batches
         of the same sequences (REFIL's imagined passes), unrolled side by side through one GRU."""
-        x = nets["encoder"](obs[Keys.ENTITIES].float(), obs[Keys.ENTITY_MASK] != 0, obs[Keys.LAST_ACTION].float())
-        m = sum(batch_sizes)
-        if x.shape[0] != copies * m:
-            raise ValueError(f"packed obs have {x.shape[0]} rows, {copies} x batch_sizes sum to {copies * m}")
+        x = self._encode(nets, obs)
+        m = self._check_packed(x, batch_sizes, copies=copies)
         x = x.reshape(copies, m, x.shape[-1])
         gru = nets["gru"]
         if copies == 1 and torch.is_grad_enabled():
@@ -666,6 +683,27 @@ class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI
             with torch.no_grad():
                 return {QF_PREDS: self._unroll_packed(nets, obs, batch_sizes)[0]}
         return {QF_PREDS: self._unroll_packed(self.nets, obs, batch_sizes)[0]}
+
+    def compute_q_values_packed_with_target(
+        self, obs: Mapping[str, torch.Tensor], batch_sizes: Sequence[int]
+    ) -> dict[str, torch.Tensor]:
+        """Live and target Q-values of the same packed sequences in one unroll: ``{QF_PREDS: [M, A],
+        QF_TARGET_PREDS: [M, A]}``, equal to :meth:`compute_q_values_packed` with ``target=False`` and
+        with ``target=True`` (the target's without gradient).
+
+        Each network encodes the rows itself; the two GRU cells step side by side through the same
+        per-step ops (:func:`rllib_ff.modules.packed_gru.packed_gru_with_frozen`), so the target's
+        unroll adds its GEMMs but no per-step ops.
+        """
+        target = self._require_targets()
+        x = self._encode(self.nets, obs)
+        with torch.no_grad():
+            x_target = self._encode(target, obs)
+        self._check_packed(x, batch_sizes)
+        h, h_target = packed_gru_with_frozen(x, batch_sizes, self.nets["gru"], x_target, target["gru"])
+        with torch.no_grad():
+            q_target = target["head"](h_target)
+        return {QF_PREDS: self.nets["head"](h), QF_TARGET_PREDS: q_target}
 
     def compute_q_values_imagined_packed(
         self, obs: Mapping[str, torch.Tensor], batch_sizes: Sequence[int], in_group: torch.Tensor

@@ -27,9 +27,11 @@ eight element-wise ops backward; the weight gradients and the input gradient are
 steps at the end. Same numbers as the stepped cell up to float rounding (tests check both, and
 ``gradcheck``).
 
-Only for gradient-recording passes: a pass without autograd (the target network) steps the cell
-itself, which then records nothing and does fewer ops than this function's forward, which keeps
-its gates for the backward.
+:func:`packed_gru_with_frozen` also steps a second, frozen cell (the target network's) through its
+own input alongside, in the same per-step ops on stacked ``[2, rows, ...]`` buffers, without
+gradient: the learner's target unroll then costs its GEMMs but no per-step ops of its own. Alone, a
+pass without autograd steps the cell itself, which then records nothing (and does fewer ops than
+this function's forward, which keeps its gates for the backward).
 """
 
 from __future__ import annotations
@@ -41,14 +43,15 @@ from typing import Any
 import torch
 from torch import nn
 
-__all__ = ["packed_gru"]
+__all__ = ["packed_gru", "packed_gru_with_frozen"]
 
 _tanh_backward = torch.ops.aten.tanh_backward.grad_input  # grad * (1 - y^2), into a given tensor
 _sigmoid_backward = torch.ops.aten.sigmoid_backward.grad_input  # grad * y * (1 - y)
 
 
 class _PackedGRU(torch.autograd.Function):
-    """Autograd function of :func:`packed_gru` over the cell's four parameters."""
+    """Autograd function of :func:`packed_gru` over the cell's four parameters, optionally stepping a
+    second, frozen cell (its input and parameters after ``batch_sizes``) alongside, without gradient."""
 
     @staticmethod
     def forward(  # type: ignore[override]
@@ -59,37 +62,53 @@ class _PackedGRU(torch.autograd.Function):
         w_hh: torch.Tensor,
         b_hh: torch.Tensor,
         batch_sizes: list[int],
-    ) -> torch.Tensor:
-        m, hid = x.shape[0], w_hh.shape[1]
+        *frozen: torch.Tensor,
+    ) -> tuple[torch.Tensor, ...]:
+        # Copy 0 is the cell with gradients, copy 1 (if given) the frozen one; both run through the
+        # same per-step ops on stacked [copies, rows, ...] buffers.
+        cells = [(x, w_ih, b_ih, w_hh, b_hh)]
+        if frozen:
+            cells.append(tuple(frozen))
+        c, m, hid = len(cells), x.shape[0], w_hh.shape[1]
         sizes = batch_sizes
-        gi = x @ w_ih.t()
-        gi += b_ih
-        gh = b_hh.expand(m, 3 * hid).clone()  # W_hh h + b_hh; h = 0 at step 0 leaves the bias
-        rz = x.new_empty(m, 2 * hid)  # r | z after the sigmoid
-        n = x.new_empty(m, hid)
-        out = x.new_empty(m, hid)
-        w_t = w_hh.t()
+        gi = x.new_empty(c, m, 3 * hid)
+        for i, (xi, wi, *_) in enumerate(cells):
+            torch.mm(xi, wi.t(), out=gi[i])
+        gi += torch.stack([cell[2] for cell in cells]).unsqueeze(1)
+        # W_hh h + b_hh; h = 0 at step 0 leaves the bias.
+        gh = torch.stack([cell[4] for cell in cells]).unsqueeze(1).expand(c, m, 3 * hid).clone()
+        rz = x.new_empty(c, m, 2 * hid)  # r | z after the sigmoid
+        n = x.new_empty(c, m, hid)
+        out = x.new_empty(c, m, hid)
+        w_t = torch.stack([cell[3].t() for cell in cells]) if c > 1 else w_hh.t()
         # Per-step views, made by one split each instead of a slice per step.
-        gi_rz, gi_n = gi[:, : 2 * hid].split(sizes), gi[:, 2 * hid :].split(sizes)
-        gh_s, gh_rz, gh_n = gh.split(sizes), gh[:, : 2 * hid].split(sizes), gh[:, 2 * hid :].split(sizes)
-        rz_s, r_s, z_s = rz.split(sizes), rz[:, :hid].split(sizes), rz[:, hid:].split(sizes)
-        n_s, out_s = n.split(sizes), out.split(sizes)
+        gi_rz, gi_n = gi[..., : 2 * hid].split(sizes, 1), gi[..., 2 * hid :].split(sizes, 1)
+        gh_s, gh_rz, gh_n = gh.split(sizes, 1), gh[..., : 2 * hid].split(sizes, 1), gh[..., 2 * hid :].split(sizes, 1)
+        rz_s, r_s, z_s = rz.split(sizes, 1), rz[..., :hid].split(sizes, 1), rz[..., hid:].split(sizes, 1)
+        n_s, out_s = n.split(sizes, 1), out.split(sizes, 1)
         for t, bs in enumerate(sizes):
             if t:
-                h_prev = out_s[t - 1][:bs]
-                gh_s[t].addmm_(h_prev, w_t)
+                h_prev = out_s[t - 1][:, :bs]
+                if c > 1:
+                    gh_s[t].baddbmm_(h_prev, w_t)
+                else:
+                    gh_s[t][0].addmm_(h_prev[0], w_t)
             torch.add(gi_rz[t], gh_rz[t], out=rz_s[t]).sigmoid_()
             torch.addcmul(gi_n[t], r_s[t], gh_n[t], out=n_s[t]).tanh_()
             if t:
                 torch.lerp(n_s[t], h_prev, z_s[t], out=out_s[t])  # n + z (h - n)
             else:
                 torch.addcmul(n_s[0], n_s[0], z_s[0], value=-1, out=out_s[0])  # (1 - z) n
-        ctx.save_for_backward(x, w_ih, w_hh, gh, rz, n, out)
+        ctx.save_for_backward(x, w_ih, w_hh, gh[0], rz[0], n[0], out[0])
         ctx.batch_sizes = sizes
-        return out
+        ctx.n_frozen = len(frozen)
+        outs = out.unbind(0)
+        if c > 1:
+            ctx.mark_non_differentiable(outs[1])
+        return outs
 
     @staticmethod
-    def backward(ctx: Any, d_out: torch.Tensor) -> tuple[Any, ...]:  # type: ignore[override]
+    def backward(ctx: Any, d_out: torch.Tensor, *_d_frozen: Any) -> tuple[Any, ...]:  # type: ignore[override]
         x, w_ih, w_hh, gh, rz, n, out = ctx.saved_tensors
         sizes: list[int] = ctx.batch_sizes
         m, hid = out.shape
@@ -135,7 +154,18 @@ class _PackedGRU(torch.autograd.Function):
             d_w_hh = d_g[sizes[0] :, hid:].t() @ h_prev_all
         else:
             d_w_hh = torch.zeros_like(w_hh)
-        return d_x, d_w_ih, d_b_ih, d_w_hh, d_b_hh, None
+        return d_x, d_w_ih, d_b_ih, d_w_hh, d_b_hh, None, *([None] * ctx.n_frozen)
+
+
+def _check(x: torch.Tensor, batch_sizes: Sequence[int], cell: nn.GRUCell) -> list[int]:
+    if cell.bias_ih is None or cell.bias_hh is None:
+        raise ValueError("packed_gru needs a GRUCell with biases (bias=True)")
+    sizes = [int(s) for s in batch_sizes]
+    if any(s < 1 for s in sizes) or any(a < b for a, b in itertools.pairwise(sizes)):
+        raise ValueError(f"batch_sizes must be positive and non-increasing, got {sizes}")
+    if x.dim() != 2 or x.shape[0] != sum(sizes):
+        raise ValueError(f"packed input must be [M, I] with M = sum(batch_sizes) = {sum(sizes)}, got {tuple(x.shape)}")
+    return sizes
 
 
 def packed_gru(x: torch.Tensor, batch_sizes: Sequence[int], cell: nn.GRUCell) -> torch.Tensor:
@@ -146,13 +176,38 @@ def packed_gru(x: torch.Tensor, batch_sizes: Sequence[int], cell: nn.GRUCell) ->
         ValueError: ``cell`` has no biases, ``batch_sizes`` is not non-increasing and positive, or it
             does not sum to ``M``.
     """
-    if cell.bias_ih is None or cell.bias_hh is None:
-        raise ValueError("packed_gru needs a GRUCell with biases (bias=True)")
-    sizes = [int(s) for s in batch_sizes]
-    if any(s < 1 for s in sizes) or any(a < b for a, b in itertools.pairwise(sizes)):
-        raise ValueError(f"batch_sizes must be positive and non-increasing, got {sizes}")
-    if x.dim() != 2 or x.shape[0] != sum(sizes):
-        raise ValueError(f"packed input must be [M, I] with M = sum(batch_sizes) = {sum(sizes)}, got {tuple(x.shape)}")
+    sizes = _check(x, batch_sizes, cell)
     if not sizes:
         return x.new_zeros(0, cell.hidden_size)
-    return _PackedGRU.apply(x, cell.weight_ih, cell.bias_ih, cell.weight_hh, cell.bias_hh, sizes)
+    return _PackedGRU.apply(x, cell.weight_ih, cell.bias_ih, cell.weight_hh, cell.bias_hh, sizes)[0]
+
+
+def packed_gru_with_frozen(
+    x: torch.Tensor, batch_sizes: Sequence[int], cell: nn.GRUCell, x_frozen: torch.Tensor, frozen: nn.GRUCell
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(packed_gru(x, batch_sizes, cell), frozen stepped through x_frozen without gradient)`` in one pass.
+
+    The frozen cell (a target network's: same sizes, no gradient wanted) steps alongside ``cell``
+    through the same per-step ops on stacked buffers, so its steps cost no ops of their own; its
+    output is the stepped cell's, up to float rounding, and records no gradient.
+
+    Raises:
+        ValueError: as :func:`packed_gru`, for either cell; ``x_frozen`` or the frozen cell's
+            parameters require gradients; the two cells differ in size.
+    """
+    sizes = _check(x, batch_sizes, cell)
+    _check(x_frozen, sizes, frozen)
+    if (frozen.input_size, frozen.hidden_size) != (cell.input_size, cell.hidden_size):
+        raise ValueError(
+            f"the frozen cell is {frozen.input_size} -> {frozen.hidden_size}, the cell {cell.input_size} -> "
+            f"{cell.hidden_size}"
+        )
+    params = (frozen.weight_ih, frozen.bias_ih, frozen.weight_hh, frozen.bias_hh)
+    if x_frozen.requires_grad or any(p.requires_grad for p in params):
+        raise ValueError("the frozen cell's input and parameters must not require gradients (a target network's)")
+    if not sizes:
+        return x.new_zeros(0, cell.hidden_size), x.new_zeros(0, cell.hidden_size)
+    out, out_frozen = _PackedGRU.apply(
+        x, cell.weight_ih, cell.bias_ih, cell.weight_hh, cell.bias_hh, sizes, x_frozen, *params
+    )
+    return out, out_frozen

@@ -33,6 +33,8 @@ RLlib's seeding switches on (:mod:`rllib_ff.torch_settings`).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
 from ray.rllib.core.columns import Columns
@@ -43,7 +45,15 @@ from ray.rllib.utils.torch_utils import clip_gradients, compute_global_norm
 
 import rllib_ff.qmix.refil as refil
 from rllib_ff.contract import Keys
-from rllib_ff.modules import HIDDEN_STATE, QF_PREDS, QF_PREDS_IN, QF_PREDS_OUT, RESETS, state_features
+from rllib_ff.modules import (
+    HIDDEN_STATE,
+    QF_PREDS,
+    QF_PREDS_IN,
+    QF_PREDS_OUT,
+    QF_TARGET_PREDS,
+    RESETS,
+    state_features,
+)
 from rllib_ff.qmix.constants import (
     AGENT_MODULE,
     GRAD_NORM,
@@ -127,22 +137,19 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
         packing = None if self.reference_unroll else _packing(b[C.PRESENT])
         if packing is None:
             return self._agent_q_reference(b, target=target)
-        flat, batch_sizes = packing
-        ent = b[C.OBS_ENTITIES]
-        bsz, t1, n = ent.shape[:3]
-        rows = bsz * t1 * n
+        obs, unpack = _packed_obs(b, packing[0])
+        return unpack(self.module[AGENT_MODULE].compute_q_values_packed(obs, packing[1], target=target)[QF_PREDS])
 
-        def pick(x: torch.Tensor) -> torch.Tensor:  # [B, T+1, N, ...] -> [M, ...] in packed order
-            return x.reshape(rows, *x.shape[3:]).index_select(0, flat)
-
-        obs = {
-            Keys.ENTITIES: pick(ent),
-            Keys.ENTITY_MASK: pick(b[C.OBS_ENTITY_MASK]),
-            Keys.LAST_ACTION: pick(b[C.OBS_LAST_ACTION]),
-        }
-        q = self.module[AGENT_MODULE].compute_q_values_packed(obs, batch_sizes, target=target)[QF_PREDS]
-        out = q.new_zeros(rows, q.shape[-1]).index_copy(0, flat, q)
-        return out.reshape(bsz, t1, n, -1)
+    def _agent_q_pair(self, b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(_agent_q(b, target=False), _agent_q(b, target=True))`` from one packing of the batch and one
+        unroll in which the target network's GRU steps beside the live one (the target's without
+        gradient); the step-by-step reference for both where the packed path declines."""
+        packing = None if self.reference_unroll else _packing(b[C.PRESENT])
+        if packing is None:
+            return self._agent_q_reference(b, target=False), self._agent_q_reference(b, target=True)
+        obs, unpack = _packed_obs(b, packing[0])
+        out = self.module[AGENT_MODULE].compute_q_values_packed_with_target(obs, packing[1])
+        return unpack(out[QF_PREDS]), unpack(out[QF_TARGET_PREDS])
 
     def _agent_q_reference(self, b: dict[str, torch.Tensor], *, target: bool) -> torch.Tensor:
         """The slow reference of :meth:`_agent_q`: every slot unrolled over all ``T+1`` steps.
@@ -191,23 +198,9 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
                 raise ValueError("REFIL needs every (episode, agent slot) present in one contiguous span")
             return None
         flat, batch_sizes = packing
-        ent = b[C.OBS_ENTITIES]
-        bsz, t1, n = ent.shape[:3]
-        rows = bsz * t1 * n
-
-        def pick(x: torch.Tensor) -> torch.Tensor:
-            return x.reshape(rows, *x.shape[3:]).index_select(0, flat)
-
-        obs = {
-            Keys.ENTITIES: pick(ent),
-            Keys.ENTITY_MASK: pick(b[C.OBS_ENTITY_MASK]),
-            Keys.LAST_ACTION: pick(b[C.OBS_LAST_ACTION]),
-        }
-        out = self.module[AGENT_MODULE].compute_q_values_imagined_packed(obs, batch_sizes, pick(b[refil.IN_GROUP]))
-
-        def unpack(q: torch.Tensor) -> torch.Tensor:
-            return q.new_zeros(rows, q.shape[-1]).index_copy(0, flat, q).reshape(bsz, t1, n, -1)
-
+        obs, unpack = _packed_obs(b, flat)
+        in_group = _pick(b[refil.IN_GROUP], flat)
+        out = self.module[AGENT_MODULE].compute_q_values_imagined_packed(obs, batch_sizes, in_group)
         return unpack(out[QF_PREDS]), unpack(out[QF_PREDS_IN]), unpack(out[QF_PREDS_OUT])
 
     def _loss(self, batch: dict[str, np.ndarray]) -> tuple[torch.Tensor, dict[str, float]]:
@@ -224,11 +217,11 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
         actions = b[C.ACTIONS].long()
         imagined = self._agent_q_imagined(b) if lam is not None else None
         if imagined is None:
-            q = self._agent_q(b, target=False)  # [B, T+1, n, A]
+            q, q_target = self._agent_q_pair(b)  # [B, T+1, n, A] each
         else:
-            q = imagined[0]
+            q, q_target = imagined[0], self._agent_q(b, target=True)
         with torch.no_grad():
-            q_next_target = self._agent_q(b, target=True)[:, 1:]
+            q_next_target = q_target[:, 1:]
             if self.config.double_q:
                 best = q[:, 1:].detach().argmax(-1, keepdim=True)
             else:
@@ -299,6 +292,30 @@ def standardize_rewards(reward: torch.Tensor, filled: torch.Tensor) -> torch.Ten
         return torch.zeros_like(reward)
     z = (reward - values.mean()) / (values.std() + REWARD_STD_EPS)
     return torch.where(filled, z, reward.new_zeros(()))
+
+
+def _pick(x: torch.Tensor, flat: torch.Tensor) -> torch.Tensor:
+    """``[B, T+1, N, ...] -> [M, ...]``: the rows ``flat`` (packed order) of the flattened steps."""
+    return x.reshape(-1, *x.shape[3:]).index_select(0, flat)
+
+
+def _packed_obs(
+    b: dict[str, torch.Tensor], flat: torch.Tensor
+) -> tuple[dict[str, torch.Tensor], Callable[[torch.Tensor], torch.Tensor]]:
+    """The agent module's packed obs of the batch's steps ``flat``, and the map of its ``[M, A]`` outputs
+    back to ``[B, T+1, N, A]`` (zero at the steps not packed)."""
+    ent = b[C.OBS_ENTITIES]
+    bsz, t1, n = ent.shape[:3]
+    obs = {
+        Keys.ENTITIES: _pick(ent, flat),
+        Keys.ENTITY_MASK: _pick(b[C.OBS_ENTITY_MASK], flat),
+        Keys.LAST_ACTION: _pick(b[C.OBS_LAST_ACTION], flat),
+    }
+
+    def unpack(q: torch.Tensor) -> torch.Tensor:
+        return q.new_zeros(bsz * t1 * n, q.shape[-1]).index_copy(0, flat, q).reshape(bsz, t1, n, -1)
+
+    return obs, unpack
 
 
 def _packing(present: torch.Tensor) -> tuple[torch.Tensor, list[int]] | None:
