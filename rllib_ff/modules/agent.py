@@ -114,7 +114,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator, Mapping, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import torch
@@ -209,9 +209,16 @@ class _MLPEncoder(nn.Module):
         self.fc = nn.Linear(len(rows) * n_features + n_actions, out_dim)
 
     def forward(self, entities: torch.Tensor, mask: torch.Tensor, last_action: torch.Tensor) -> torch.Tensor:
+        return self.encode(self.prepare(entities, mask, last_action))
+
+    def prepare(self, entities: torch.Tensor, mask: torch.Tensor, last_action: torch.Tensor) -> torch.Tensor:
+        """The weight-free part: the Linear's input (the same for the live and the target network)."""
         rows = entities.index_select(-2, self.rows) * mask.index_select(-1, self.rows).unsqueeze(-1)
-        x = torch.cat([rows.flatten(-2), last_action], dim=-1)
-        return torch.relu(self.fc(x))
+        return torch.cat([rows.flatten(-2), last_action], dim=-1)
+
+    def encode(self, prepared: torch.Tensor) -> torch.Tensor:
+        """The weighted part, on :meth:`prepare`'s output."""
+        return torch.relu(self.fc(prepared))
 
 
 #: Hidden-layer rows per block of :class:`_AttendHiddenRows` (x 128 wide: 1 MiB of float32 hidden
@@ -381,6 +388,25 @@ def _attend_layout(
     return order, order.index_select(0, step) * e + row, blocks, None
 
 
+class _AttendInputs(NamedTuple):
+    """:meth:`_AttentionEncoder.prepare`'s output: ``lead`` batch axes, ``e`` rows per agent-step,
+    ``n_rows = M * e``; ``_attend_layout``'s ``order`` (and its inverse), ``flat, blocks, ignore``; the packed attended
+    rows ``[P, F + k + 1]`` and own rows ``[M, F + k + 1]`` (with the bias column) and
+    ``last_action [M, A]``, in the layout's order."""
+
+    lead: torch.Size
+    e: int
+    n_rows: int
+    order: torch.Tensor | None
+    inverse: torch.Tensor | None
+    flat: torch.Tensor
+    blocks: list[tuple[int, int]]
+    ignore: torch.Tensor | None
+    rows: torch.Tensor
+    own: torch.Tensor
+    last_action: torch.Tensor
+
+
 class _AttentionEncoder(nn.Module):
     """Per-row token MLP, own token (row 0) attends over present rows, then Linear -> ReLU."""
 
@@ -402,6 +428,11 @@ class _AttentionEncoder(nn.Module):
     weights: torch.Tensor | None = None
 
     def forward(self, entities: torch.Tensor, mask: torch.Tensor, last_action: torch.Tensor) -> torch.Tensor:
+        return self.encode(self.prepare(entities, mask, last_action))
+
+    def prepare(self, entities: torch.Tensor, mask: torch.Tensor, last_action: torch.Tensor) -> _AttendInputs:
+        """The weight-free part (the same for the live and the target network): which rows each
+        agent-step attends, their layout, and the packed row and own-row inputs."""
         lead, (e, f) = entities.shape[:-2], entities.shape[-2:]
         ent, msk = entities.reshape(-1, e, f), mask.reshape(-1, e)
         attend = msk.clone()
@@ -432,6 +463,13 @@ class _AttentionEncoder(nn.Module):
             last_action = last_action.index_select(0, order)
         rows = torch.cat([*row_parts, rows.new_ones(rows.shape[0], 1)], dim=-1)
         own = torch.cat([*own_parts, own.new_ones(own.shape[0], 1)], dim=-1)
+        inverse = None if order is None else _inverse(order)
+        return _AttendInputs(lead, e, attend.numel(), order, inverse, flat, blocks, ignore, rows, own, last_action)
+
+    def encode(self, prepared: _AttendInputs) -> torch.Tensor:
+        """The weighted part, on :meth:`prepare`'s output."""
+        p = prepared
+        rows, own, last_action = p.rows, p.own, p.last_action
         first = self.token[0]
         # Built [in + 1, K] contiguous, not as the transpose of a [K, in + 1] matrix: autograd gives
         # a weight gradient the layout of the weight, and as a transpose it is ``d_hidden^T @ rows``,
@@ -441,13 +479,13 @@ class _AttentionEncoder(nn.Module):
         # The own row's hidden layer; its token (the second Linear of it) is never formed: that
         # Linear is folded into the query projection and into fc (see _own_query_attention).
         own_hidden = torch.relu(own @ w_first)
-        x, weights = self._own_query_attention(own_hidden, rows, w_first, blocks, ignore, last_action)
-        if order is not None:
-            x = x.index_select(0, _inverse(order))
+        x, weights = self._own_query_attention(own_hidden, rows, w_first, p.blocks, p.ignore, last_action)
+        if p.inverse is not None:
+            x = x.index_select(0, p.inverse)
         if self.record_weights:
-            per_row = weights.new_zeros(attend.numel(), weights.shape[-1]).index_copy_(0, flat, weights.detach())
-            self.weights = per_row.view(*lead, e, -1).transpose(-1, -2)  # [*lead, heads, E]
-        return x.reshape(*lead, -1)
+            per_row = weights.new_zeros(p.n_rows, weights.shape[-1]).index_copy_(0, p.flat, weights.detach())
+            self.weights = per_row.view(*p.lead, p.e, -1).transpose(-1, -2)  # [*lead, heads, E]
+        return x.reshape(*p.lead, -1)
 
     def _own_query_attention(
         self,
@@ -696,9 +734,13 @@ class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI
         unroll adds its GEMMs but no per-step ops.
         """
         target = self._require_targets()
-        x = self._encode(self.nets, obs)
+        # The encoders' weight-free part (row selection, packing, layout) once for both networks.
+        prepared = self.nets["encoder"].prepare(
+            obs[Keys.ENTITIES].float(), obs[Keys.ENTITY_MASK] != 0, obs[Keys.LAST_ACTION].float()
+        )
+        x = self.nets["encoder"].encode(prepared)
         with torch.no_grad():
-            x_target = self._encode(target, obs)
+            x_target = target["encoder"].encode(prepared)
         self._check_packed(x, batch_sizes)
         h, h_target = packed_gru_with_frozen(x, batch_sizes, self.nets["gru"], x_target, target["gru"])
         with torch.no_grad():
