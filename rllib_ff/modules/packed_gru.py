@@ -74,32 +74,35 @@ class _PackedGRU(torch.autograd.Function):
         gi = x.new_empty(c, m, 3 * hid)
         for i, (xi, wi, *_) in enumerate(cells):
             torch.mm(xi, wi.t(), out=gi[i])
-        gi += torch.stack([cell[2] for cell in cells]).unsqueeze(1)
-        # W_hh h + b_hh; h = 0 at step 0 leaves the bias.
-        gh = torch.stack([cell[4] for cell in cells]).unsqueeze(1).expand(c, m, 3 * hid).clone()
+        # The r and z gates add b_ih and b_hh alike: both go into gi; b_hn stays apart (r scales it).
+        b_hh_s = torch.stack([cell[4] for cell in cells])
+        bias = torch.stack([cell[2] for cell in cells])
+        bias[:, : 2 * hid] += b_hh_s[:, : 2 * hid]
+        gi += bias.unsqueeze(1)
+        gh_n = b_hh_s[:, 2 * hid :].unsqueeze(1).expand(c, m, hid).clone()  # W_hn h + b_hn (h = 0: b_hn)
         rz = x.new_empty(c, m, 2 * hid)  # r | z after the sigmoid
         n = x.new_empty(c, m, hid)
         out = x.new_empty(c, m, hid)
-        w_t = torch.stack([cell[3].t() for cell in cells]) if c > 1 else w_hh.t()
+        w_rz = torch.stack([cell[3][: 2 * hid].t() for cell in cells])  # [c, H, 2H]
+        w_n = torch.stack([cell[3][2 * hid :].t() for cell in cells])  # [c, H, H]
         # Per-step views, made by one split each instead of a slice per step.
         gi_rz, gi_n = gi[..., : 2 * hid].split(sizes, 1), gi[..., 2 * hid :].split(sizes, 1)
-        gh_s, gh_rz, gh_n = gh.split(sizes, 1), gh[..., : 2 * hid].split(sizes, 1), gh[..., 2 * hid :].split(sizes, 1)
+        gh_n_s = gh_n.split(sizes, 1)
         rz_s, r_s, z_s = rz.split(sizes, 1), rz[..., :hid].split(sizes, 1), rz[..., hid:].split(sizes, 1)
         n_s, out_s = n.split(sizes, 1), out.split(sizes, 1)
         for t, bs in enumerate(sizes):
             if t:
                 h_prev = out_s[t - 1][:, :bs]
-                if c > 1:
-                    gh_s[t].baddbmm_(h_prev, w_t)
-                else:
-                    gh_s[t][0].addmm_(h_prev[0], w_t)
-            torch.add(gi_rz[t], gh_rz[t], out=rz_s[t]).sigmoid_()
-            torch.addcmul(gi_n[t], r_s[t], gh_n[t], out=n_s[t]).tanh_()
+                torch.baddbmm(gi_rz[t], h_prev, w_rz, out=rz_s[t]).sigmoid_()
+                gh_n_s[t].baddbmm_(h_prev, w_n)
+            else:
+                torch.sigmoid(gi_rz[0], out=rz_s[0])
+            torch.addcmul(gi_n[t], r_s[t], gh_n_s[t], out=n_s[t]).tanh_()
             if t:
                 torch.lerp(n_s[t], h_prev, z_s[t], out=out_s[t])  # n + z (h - n)
             else:
                 torch.addcmul(n_s[0], n_s[0], z_s[0], value=-1, out=out_s[0])  # (1 - z) n
-        ctx.save_for_backward(x, w_ih, w_hh, gh[0], rz[0], n[0], out[0])
+        ctx.save_for_backward(x, w_ih, w_hh, gh_n[0], rz[0], n[0], out[0])
         ctx.batch_sizes = sizes
         ctx.n_frozen = len(frozen)
         outs = out.unbind(0)
@@ -109,7 +112,7 @@ class _PackedGRU(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx: Any, d_out: torch.Tensor, *_d_frozen: Any) -> tuple[Any, ...]:  # type: ignore[override]
-        x, w_ih, w_hh, gh, rz, n, out = ctx.saved_tensors
+        x, w_ih, w_hh, gh_n, rz, n, out = ctx.saved_tensors
         sizes: list[int] = ctx.batch_sizes
         m, hid = out.shape
         d_h = d_out.contiguous().clone()  # the rows' d h', each step adding its d h_prev into the one before
@@ -119,7 +122,7 @@ class _PackedGRU(torch.autograd.Function):
         scratch = d_out.new_empty(sizes[0] if sizes else 0, 2 * hid)
         d_h_s, out_s, n_s = d_h.split(sizes), out.split(sizes), n.split(sizes)
         rz_s, r_s, z_s = rz.split(sizes), rz[:, :hid].split(sizes), rz[:, hid:].split(sizes)
-        gh_n_s = gh[:, 2 * hid :].split(sizes)
+        gh_n_s = gh_n.split(sizes)
         d_an_s, d_arz_s = d_g[:, :hid].split(sizes), d_g[:, hid : 3 * hid].split(sizes)
         d_ghn_s, d_gh_s = d_g[:, 3 * hid :].split(sizes), d_g[:, hid:].split(sizes)
         for t in range(len(sizes) - 1, -1, -1):
