@@ -1,8 +1,9 @@
 """Microbenchmark of QMIX's pieces in ONE process (no Ray actors): the env runner's step, the
 episode conversion and one learner update, on real MPEv2 episodes at the project defaults.
 
-1. A local ``MultiAgentEnvRunner`` (the config's envs per runner, the QMIX agent module, epsilon
-   1) samples ``--episodes`` whole episodes; printed: env steps/s inside ``sample``.
+1. A local env runner of the config's class (``FreshEpisodeEnvRunner``, as in training; the config's
+   envs per runner, the QMIX agent module, epsilon 1) samples ``--episodes`` whole episodes;
+   printed: env steps/s inside ``sample``.
 2. ``episode_to_arrays`` converts each; printed: the median ms per episode.
 3. The learner (``config.build_learner()``) runs ``--updates`` updates on batches of
    ``train_batch_size`` of those episodes (``stack_episodes``); printed: the median ms per update
@@ -58,7 +59,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     import numpy as np
     import torch
-    from ray.rllib.env.multi_agent_env_runner import MultiAgentEnvRunner
 
     from rllib_ff.experiment import build_config
     from rllib_ff.qmix.constants import AGENT_MODULE
@@ -71,7 +71,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     cfg.validate()
     agent_ids = cfg.env_info().agent_ids
 
-    runner = MultiAgentEnvRunner(config=cfg)
+    runner = cfg.env_runner_cls(config=cfg)  # the runner training uses (FreshEpisodeEnvRunner)
     runner.module[AGENT_MODULE].epsilon = 1.0
     runner.sample(num_episodes=cfg.num_envs_per_env_runner)  # warm-up
     episodes = []
