@@ -21,11 +21,12 @@ first, then step 1 of the ``batch_sizes[1]`` sequences still running, ...; ``sum
 Why: stepped through autograd, each step of a learner batch (~100 rows of 64-128 features) costs
 two GEMMs and a dozen small ops forward and about twice that backward (per-step weight-gradient
 GEMMs, zero-filled gradients of ``h[:bs]``, gradient accumulation), and on a CPU the per-op cost
-at these sizes rivals the arithmetic. Here the input projection of all steps is one GEMM; each
-step does one GEMM and five element-wise ops forward into preallocated buffers, and one GEMM and
-eight element-wise ops backward; the weight gradients and the input gradient are GEMMs over all
-steps at the end. Same numbers as the stepped cell up to float rounding (tests check both, and
-``gradcheck``).
+at these sizes rivals the arithmetic. Here the input projection of all steps is one GEMM (with
+the r and z gates' recurrent bias folded into its bias); each step does two GEMMs (the r | z
+pre-activations, written from the input projection, and ``W_hn h + b_hn``) and four element-wise
+ops forward into preallocated buffers, and one GEMM and eight element-wise ops backward; the
+weight gradients and the input gradient are GEMMs over all steps at the end. Same numbers as the
+stepped cell up to float rounding (tests check both, and ``gradcheck``).
 
 :func:`packed_gru_with_frozen` also steps a second, frozen cell (the target network's) through its
 own input alongside, in the same per-step ops on stacked ``[2, rows, ...]`` buffers, without
