@@ -669,25 +669,19 @@ class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI
         return {QF_PREDS: q, Columns.STATE_OUT: {HIDDEN_STATE: h}}
 
     @staticmethod
-    def _encode(nets: nn.ModuleDict, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        """``nets``' encoder on packed obs rows: ``[M, rnn_input_dim]``."""
-        return nets["encoder"](obs[Keys.ENTITIES].float(), obs[Keys.ENTITY_MASK] != 0, obs[Keys.LAST_ACTION].float())
-
-    @staticmethod
-    def _check_packed(x: torch.Tensor, batch_sizes: Sequence[int], *, copies: int = 1) -> int:
-        """``M = sum(batch_sizes)``; raises if ``x`` does not hold ``copies * M`` rows."""
-        m = sum(batch_sizes)
-        if x.shape[0] != copies * m:
-            raise ValueError(f"packed obs have {x.shape[0]} rows, {copies} x batch_sizes sum to {copies * m}")
-        return m
+    def _encoder_inputs(obs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(entities, mask, last_action)`` of packed obs rows, as the encoders take them."""
+        return obs[Keys.ENTITIES].float(), obs[Keys.ENTITY_MASK] != 0, obs[Keys.LAST_ACTION].float()
 
     def _unroll_packed(
         self, nets: nn.ModuleDict, obs: Mapping[str, torch.Tensor], batch_sizes: Sequence[int], *, copies: int = 1
     ) -> torch.Tensor:
         """``[copies, M, A]`` Q-values; obs rows ``[copies * M, ...]`` are ``copies`` stacked packed batches
         of the same sequences (REFIL's imagined passes), unrolled side by side through one GRU."""
-        x = self._encode(nets, obs)
-        m = self._check_packed(x, batch_sizes, copies=copies)
+        x = nets["encoder"](*self._encoder_inputs(obs))
+        m = sum(batch_sizes)
+        if x.shape[0] != copies * m:
+            raise ValueError(f"packed obs have {x.shape[0]} rows, {copies} x batch_sizes sum to {copies * m}")
         x = x.reshape(copies, m, x.shape[-1])
         gru = nets["gru"]
         if copies == 1 and torch.is_grad_enabled():
@@ -735,13 +729,11 @@ class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI
         """
         target = self._require_targets()
         # The encoders' weight-free part (row selection, packing, layout) once for both networks.
-        prepared = self.nets["encoder"].prepare(
-            obs[Keys.ENTITIES].float(), obs[Keys.ENTITY_MASK] != 0, obs[Keys.LAST_ACTION].float()
-        )
+        prepared = self.nets["encoder"].prepare(*self._encoder_inputs(obs))
         x = self.nets["encoder"].encode(prepared)
         with torch.no_grad():
             x_target = target["encoder"].encode(prepared)
-        self._check_packed(x, batch_sizes)
+        # packed_gru_with_frozen checks that the rows match batch_sizes.
         h, h_target = packed_gru_with_frozen(x, batch_sizes, self.nets["gru"], x_target, target["gru"])
         with torch.no_grad():
             q_target = target["head"](h_target)
