@@ -704,6 +704,72 @@ def test_qmixer_on_the_first_slots_equals_padded(activation: str) -> None:
         mixer(torch.randn(2, 5, 8), state)
 
 
+def _plain_qmix(mixer, q, state, mask, group_states=None, agent_group=None):
+    """The definition of QMixer.forward in plain ops: each hypernetwork as an nn.Sequential on the
+    state, the products as einsums."""
+    n = q.shape[-1] if group_states is None else q.shape[-1] // 2
+    e = mixer.embed_dim
+
+    def w1_of(s):
+        return mixer.hyper_w1(s)[..., : n * e].reshape(*s.shape[:-1], n, e)
+
+    present = mask
+    if group_states is None:
+        w1 = w1_of(state)
+    else:
+        w1_a, w1_b = (w1_of(s) for s in group_states)
+        g = agent_group.unsqueeze(-1)
+        w1 = torch.cat([torch.where(g, w1_a, w1_b), torch.where(g, w1_b, w1_a)], dim=-2)
+        present = torch.cat([mask, mask], dim=-1)
+    q = torch.where(present, q, torch.zeros_like(q))
+    if mixer.activation == "abs":
+        w1 = w1.abs()
+    else:
+        w1 = w1.masked_fill(~present.unsqueeze(-1), torch.finfo(w1.dtype).min).softmax(dim=-2)
+    w1 = w1 * present.unsqueeze(-1).to(q.dtype)
+    w_final = mixer.hyper_w_final(state).abs().unsqueeze(-1)
+    hidden = torch.nn.functional.elu(torch.einsum("...n,...ne->...e", q, w1) + mixer.hyper_b1(state))
+    return (torch.einsum("...e,...eo->...o", hidden, w_final) + mixer.V(state)).squeeze(-1)
+
+
+@pytest.mark.parametrize("imagined", [False, True], ids=["plain", "imagined"])
+@pytest.mark.parametrize("activation", ["abs", "softmax"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_qmixer_equals_its_plain_reference(dtype: torch.dtype, activation: str, imagined: bool) -> None:
+    """QMixer (which computes only the first n agents' rows of w1) gives the q_tot and the gradients
+    (q, every parameter) of the plain definition, on sliced (non-contiguous) states as the learner
+    passes them, with some agents and one whole step absent, and for REFIL's imagined mixing."""
+    from rllib_ff.modules import QMixer
+
+    torch.manual_seed(0)
+    n_slots, s, n = 7, 12, 3
+    mixer = QMixer(n_slots, s, embed_dim=4, hypernet_embed=8, activation=activation).to(dtype)
+    states = torch.randn(2, 6, s, dtype=dtype)
+    state = states[:, :-1]  # as the learner's state[:, :-1]: not contiguous
+    assert not state.is_contiguous()
+    mask = torch.rand(2, 5, n) > 0.3
+    mask[1, 2] = False
+    q = torch.randn(2, 5, 2 * n if imagined else n, dtype=dtype, requires_grad=True)
+    kwargs = {}
+    if imagined:
+        kwargs = {
+            "group_states": (states[:, 1:] * 0.5, states[:, 1:] - 1.0),
+            "agent_group": torch.rand(2, 5, n) > 0.5,
+        }
+    results = []
+    for forward in (lambda: mixer(q, state, mask, **kwargs), lambda: _plain_qmix(mixer, q, state, mask, **kwargs)):
+        out = forward()
+        params = [q, *mixer.parameters()]
+        grads = torch.autograd.grad((out * torch.linspace(-1, 2, out.numel(), dtype=dtype).view_as(out)).sum(), params)
+        results.append((out.detach(), grads))
+    (out, grads), (ref, ref_grads) = results
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    assert out.shape == (2, 5)
+    torch.testing.assert_close(out, ref, rtol=tol, atol=tol)
+    for name, g, r in zip(["q", *(k for k, _ in mixer.named_parameters())], grads, ref_grads, strict=True):
+        torch.testing.assert_close(g, r, rtol=tol, atol=tol, msg=lambda m, name=name: f"{name}: {m}")
+
+
 # ---------------------------------------------------------------------- packed GRU (learner unroll)
 def _stepped_gru(x: torch.Tensor, batch_sizes: list[int], cell: torch.nn.GRUCell) -> torch.Tensor:
     """The definition: ``cell`` stepped through the packed rows, autograd doing the backward."""
