@@ -57,6 +57,13 @@ iteration, as configured), on ``ray.init(num_cpus=2, include_dashboard=False)``.
   the replay to its capacity with copies of its episodes (real shapes, separate arrays) and prints
   the driver's peak RSS after that: the driver + runner peak a long run reaches.
 
+- **machine probe**: the same fixed work (:func:`machine_probe`: a packed-GRU forward and
+  backward, the learner's unroll, on synthetic sequences of a Spread learner batch's shape) timed
+  on the driver right before each method's algorithm is built and right after it is stopped (no
+  env runner working then). A shared 2-core machine's speed drifts (the same update has been seen
+  to take 1.8x longer ten minutes later): the probe, printed per method and as a column of the
+  table, says how fast the machine was while each figure was taken (larger = slower).
+
 - **FlickerFusion's overhead**: for ``ff_*`` methods, the extra wall time per env step against
   the backbone (``qmix_*``), end-to-end and sampling-only, and the time spent inside the
   ``EntityDropout`` piece on the runner as a share of the runner's ``sample`` time (RLlib's own
@@ -126,10 +133,44 @@ RUNNER_PHASES = (R_SAMPLE, R_CONVERT, R_METRICS)
 EXACT_RUNNER_PHASES = (R_SAMPLE,)
 #: FlickerFusion's connector piece, timed on the runner (part of ``sample``, not added to the busy time).
 R_DROPOUT = "EntityDropout"
+#: The machine probe's work: packed sequences (all ``PROBE_STEPS`` long), GRU input and hidden width
+#: (a Spread in-domain learner batch: 32 episodes x ~2.6 agents, 100 steps, 32 -> 64), and passes timed.
+PROBE_SEQUENCES, PROBE_STEPS, PROBE_INPUT, PROBE_HIDDEN = 83, 100, 32, 64
+PROBE_RUNS = 5
 
 
 def mib_from_kib(kib: float) -> float:
     return kib / 1024.0
+
+
+def machine_probe() -> float:
+    """Median ms of :data:`PROBE_RUNS` forward + backward passes of the learner's packed GRU
+    (``rllib_ff.modules.packed_gru``) on fixed synthetic inputs (seed 0, one torch thread, after one
+    untimed pass): the same work every call, so its time tracks the machine's speed."""
+    import torch
+
+    from rllib_ff.modules.packed_gru import packed_gru
+    from rllib_ff.qmix.torch.allocator import keep_freed_memory
+
+    keep_freed_memory()  # as in the learner's process: freed blocks stay in the heap
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        gen = torch.Generator().manual_seed(0)
+        with torch.random.fork_rng():
+            torch.manual_seed(0)
+            cell = torch.nn.GRUCell(PROBE_INPUT, PROBE_HIDDEN)
+        sizes = [PROBE_SEQUENCES] * PROBE_STEPS
+        x = torch.randn(sum(sizes), PROBE_INPUT, generator=gen, requires_grad=True)
+        times = []
+        for i in range(PROBE_RUNS + 1):
+            t0 = time.perf_counter()
+            packed_gru(x, sizes, cell).sum().backward()
+            if i:
+                times.append(1e3 * (time.perf_counter() - t0))
+        return statistics.median(times)
+    finally:
+        torch.set_num_threads(threads)
 
 
 def peak_rss_mib() -> float:
@@ -336,6 +377,11 @@ class Result:
     replay_episodes: int = 0
     replay_mib: float = 0.0
     replay_capacity: int = 0
+    probe_ms: tuple[float, float] = (0.0, 0.0)  # machine_probe() before the build, after the stop
+
+    @property
+    def probe_mean_ms(self) -> float:
+        return statistics.fmean(self.probe_ms)
 
     @property
     def rate(self) -> float:
@@ -484,6 +530,7 @@ def bench_method(
         f"overlap_sampling={res.overlap}, training compositions "
         f"{config.env_config.get('composition_weights', OWN_COMPOSITIONS)}"
     )
+    probe_before = machine_probe()
     t0 = time.perf_counter()
     algo = config.build_algo()
     res.build_s = time.perf_counter() - t0
@@ -556,6 +603,7 @@ def bench_method(
             res.full_replay_driver_rss_mib = peak_rss_mib()
     finally:
         algo.stop()
+    res.probe_ms = (probe_before, machine_probe())
     report_method(res, log)
     return res
 
@@ -614,6 +662,10 @@ def report_method(r: Result, log: Callable) -> None:
     )
     log(f"  env runner peak RSS after the end-to-end window (before sampling-only): {r.runner_rss_e2e_mib:,.0f} MiB")
     log(f"threads {m}: torch.get_num_threads() driver (learner) {r.threads[0]}, env runner {r.threads[1]}")
+    log(
+        f"machine probe {m}: {r.probe_ms[0]:.1f} ms before the build, {r.probe_ms[1]:.1f} ms after the stop "
+        "(the same fixed work each time; larger = slower machine)"
+    )
     full = r.replay_mib / max(r.replay_episodes, 1) * r.replay_capacity
     if r.full_replay_driver_rss_mib:
         log(
@@ -650,6 +702,7 @@ def report_summary(results: Sequence[Result], log: Callable) -> None:
     log(
         f"{'method':<18}{'end-to-end':>12}{'sampling-only':>15}{'update ms':>11}{'upd/1k steps':>14}"
         f"{'learner ceiling':>17}{'fraction':>10}{'updates':>9}{'peak RSS MiB':>14}{'agents/step':>13}"
+        f"{'probe ms':>10}"
     )
     rows = {}
     for method, rs in by_method.items():
@@ -660,12 +713,19 @@ def report_summary(results: Sequence[Result], log: Callable) -> None:
         fraction = statistics.median([r.fraction for r in rs])
         rep = median_result(rs)
         agents = statistics.median([r.agents_per_step for r in rs])
+        probe = statistics.median([r.probe_mean_ms for r in rs])
         rows[method] = (rate, sample_rate, rs, agents)
         rss = f"{rep.driver_rss_mib + rep.runner_rss_mib:,.0f}"
         log(
             f"{method:<18}{rate:>12,.0f}{sample_rate:>15,.0f}{upd:>11.1f}{per_k:>14.2f}{ceiling:>17,.0f}"
-            f"{fraction:>10.2f}{rep.updates:>9}{rss:>14}{agents:>13.3f}"
+            f"{fraction:>10.2f}{rep.updates:>9}{rss:>14}{agents:>13.3f}{probe:>10.1f}"
         )
+    probes = [x for r in results for x in r.probe_ms]
+    log(
+        f"machine probe over the run: {min(probes):.1f} to {max(probes):.1f} ms "
+        f"(median {statistics.median(probes):.1f}; the same fixed work before and after every method; "
+        "larger = slower machine)"
+    )
     for method, (rate, sample_rate, rs, agents) in rows.items():
         base = rows.get(rs[0].baseline or "")
         if base is None:

@@ -63,8 +63,12 @@ def test_bench_train_prints_throughput_sampling_and_memory(capsys: pytest.Captur
         re.M,
     ), out
     # Agents per env step from RLlib's per-agent step counts: in-domain Spread has 1 to 4 agents.
-    m = re.search(r"^qmix_mlp\s.*\s(\d+\.\d{3})$", out, re.M)
+    m = re.search(r"^qmix_mlp\s.*\s(\d+\.\d{3})\s+(\d+\.\d)$", out, re.M)
     assert m and 1.0 <= float(m.group(1)) <= 4.0, out
+    assert float(m.group(2)) > 0, "the machine probe's column"
+    assert re.search(r"^machine probe qmix_mlp: \d+\.\d ms before the build, \d+\.\d ms after the stop ", out, re.M), (
+        out
+    )
     assert re.search(
         r"^target spread mlp >= 1,000 env steps/s end-to-end, stretch 1,300: "
         r"qmix_mlp (MET|NOT MET); stretch (MET|NOT MET)$",
@@ -108,6 +112,7 @@ def test_summary_reports_medians_and_ff_overhead_per_repeat() -> None:
         r.sample_wall_s = 10.0
         r.runner_s = {bench.R_SAMPLE: 4.0}
         r.dropout_s = 4.0 * dropout_share
+        r.probe_ms = (rate / 100, rate / 100 + 2.0)  # e.g. qmix_mlp at 1000: 10 and 12 ms
         return r
 
     results = [
@@ -129,7 +134,26 @@ def test_summary_reports_medians_and_ff_overhead_per_repeat() -> None:
     assert "EntityDropout itself: 3.0% of the runner's sample time" in text
     # Per agent step: 2.0 * 1100 = 2200 against 2.2 * 1050 = 2310 agent steps/s, -4.8%.
     assert "per agent step: -4.8% end-to-end; ff_mlp's training episodes have +10.0% agents per env step" in text
-    assert re.search(r"^qmix_mlp\s.*\s2\.000$", text, re.M) and re.search(r"^ff_mlp\s.*\s2\.200$", text, re.M), text
+    # Agents per step, then the probe: the median over repeats of each repeat's mean (11, 12, 13 ms).
+    assert re.search(r"^qmix_mlp\s.*\s2\.000\s+12\.0$", text, re.M), text
+    assert re.search(r"^ff_mlp\s.*\s2\.200\s+11\.5$", text, re.M), text
+    assert "machine probe over the run: 9.0 to 14.0 ms (median 11.8;" in text
+
+
+def test_machine_probe_times_the_same_work() -> None:
+    """The probe is a real packed-GRU pass (positive, finite ms), leaves torch's thread count and
+    global RNG as it found them, and does the same work every call (same output gradient)."""
+    import torch
+
+    bench = load_bench_train()
+    threads = torch.get_num_threads()
+    torch.manual_seed(123)
+    expected = torch.rand(3)
+    torch.manual_seed(123)
+    ms = [bench.machine_probe() for _ in range(2)]
+    assert all(0 < x < 60_000 for x in ms), ms
+    assert torch.get_num_threads() == threads
+    torch.testing.assert_close(torch.rand(3), expected)  # the probe's init did not draw from it
 
 
 def test_agent_steps_of_a_result() -> None:
