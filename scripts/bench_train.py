@@ -59,8 +59,8 @@ iteration, as configured), on ``ray.init(num_cpus=2, include_dashboard=False)``.
 
 - **machine probe**: the same fixed work (:func:`machine_probe`: a packed-GRU forward and
   backward, the learner's unroll, on synthetic sequences of a Spread learner batch's shape) timed
-  on the driver right before each method's algorithm is built and right after it is stopped (no
-  env runner working then). A shared 2-core machine's speed drifts (the same update has been seen
+  on the driver right before each method's algorithm is built and a few seconds after it is
+  stopped (no env runner working then). A shared 2-core machine's speed drifts (the same update has been seen
   to take 1.8x longer ten minutes later): the probe, printed per method and as a column of the
   table, says how fast the machine was while each figure was taken (larger = slower).
 
@@ -137,6 +137,9 @@ R_DROPOUT = "EntityDropout"
 #: (a Spread in-domain learner batch: 32 episodes x ~2.6 agents, 100 steps, 32 -> 64), and passes timed.
 PROBE_SEQUENCES, PROBE_STEPS, PROBE_INPUT, PROBE_HIDDEN = 83, 100, 32, 64
 PROBE_RUNS = 5
+#: Seconds waited after ``algo.stop()`` before the second probe: the env runner's process may still
+#: be finishing its in-flight sample or exiting (seen: probes up to 2x slower right after the stop).
+PROBE_SETTLE_S = 3.0
 
 
 def mib_from_kib(kib: float) -> float:
@@ -603,6 +606,7 @@ def bench_method(
             res.full_replay_driver_rss_mib = peak_rss_mib()
     finally:
         algo.stop()
+    time.sleep(PROBE_SETTLE_S)
     res.probe_ms = (probe_before, machine_probe())
     report_method(res, log)
     return res
