@@ -60,9 +60,10 @@ iteration, as configured), on ``ray.init(num_cpus=2, include_dashboard=False)``.
 - **machine probe**: the same fixed work (:func:`machine_probe`: a packed-GRU forward and
   backward, the learner's unroll, on synthetic sequences of a Spread learner batch's shape) timed
   on the driver right before each method's algorithm is built and a few seconds after it is
-  stopped (no env runner working then). A shared 2-core machine's speed drifts (the same update has been seen
-  to take 1.8x longer ten minutes later): the probe, printed per method and as a column of the
-  table, says how fast the machine was while each figure was taken (larger = slower).
+  stopped (no env runner working then). A shared 2-core machine's speed drifts (one Spread
+  update has been seen to take 92 ms, then 158 ms two minutes later): the probe, printed per
+  method, as a column of the table and as the run's range, says how fast the machine was around
+  each figure (larger = slower). It does not catch every drift within a window.
 
 - **FlickerFusion's overhead**: for ``ff_*`` methods, the extra wall time per env step against
   the backbone (``qmix_*``), end-to-end and sampling-only, and the time spent inside the
