@@ -390,14 +390,13 @@ def _attend_layout(
 
 class _AttendInputs(NamedTuple):
     """:meth:`_AttentionEncoder.prepare`'s output: ``lead`` batch axes, ``e`` rows per agent-step,
-    ``n_rows = M * e``; ``_attend_layout``'s ``order`` (and its inverse), ``flat, blocks, ignore``; the packed attended
-    rows ``[P, F + k + 1]`` and own rows ``[M, F + k + 1]`` (with the bias column) and
-    ``last_action [M, A]``, in the layout's order."""
+    ``n_rows = M * e``; the inverse of ``_attend_layout``'s ``order`` (None when it keeps the
+    order), its ``flat, blocks, ignore``; the packed attended rows ``[P, F + k + 1]`` and own rows
+    ``[M, F + k + 1]`` (with the bias column) and ``last_action [M, A]``, in the layout's order."""
 
     lead: torch.Size
     e: int
     n_rows: int
-    order: torch.Tensor | None
     inverse: torch.Tensor | None
     flat: torch.Tensor
     blocks: list[tuple[int, int]]
@@ -464,7 +463,7 @@ class _AttentionEncoder(nn.Module):
         rows = torch.cat([*row_parts, rows.new_ones(rows.shape[0], 1)], dim=-1)
         own = torch.cat([*own_parts, own.new_ones(own.shape[0], 1)], dim=-1)
         inverse = None if order is None else _inverse(order)
-        return _AttendInputs(lead, e, attend.numel(), order, inverse, flat, blocks, ignore, rows, own, last_action)
+        return _AttendInputs(lead, e, attend.numel(), inverse, flat, blocks, ignore, rows, own, last_action)
 
     def encode(self, prepared: _AttendInputs) -> torch.Tensor:
         """The weighted part, on :meth:`prepare`'s output."""
