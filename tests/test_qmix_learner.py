@@ -582,7 +582,7 @@ def loss_and_grads(learner, batch: dict[str, np.ndarray]) -> tuple[float, dict[A
 
 
 @pytest.mark.parametrize("backbone", ["mlp", "attention"])
-def test_packed_unroll_matches_stepwise_reference(dims, monkeypatch, backbone: str) -> None:
+def test_packed_unroll_matches_stepwise_reference(dims, backbone: str) -> None:
     """The packed unroll (present steps only) gives the loss and gradients of the slow reference
     (every slot unrolled over all steps with resets) on a batch with entering, leaving and
     absent agents and padded steps."""
@@ -591,8 +591,7 @@ def test_packed_unroll_matches_stepwise_reference(dims, monkeypatch, backbone: s
     short = make_episode(dims, presence(dims, 3, {0: (0, 3), 4: (1, 3), 2: (0, 0)}), terminated=True, seed=12)
     batch = stack_episodes([long, short, long])
     loss, grads = loss_and_grads(learner, batch)
-    reference = learner._agent_q_reference
-    monkeypatch.setattr(learner, "_agent_q_pair", lambda b: (reference(b, target=False), reference(b, target=True)))
+    learner.reference_unroll = True  # the learner's own switch: every agent-Q path takes the reference
     ref_loss, ref_grads = loss_and_grads(learner, batch)
     assert loss == pytest.approx(ref_loss, rel=1e-5, abs=1e-5)
     assert grads.keys() == ref_grads.keys()
