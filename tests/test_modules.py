@@ -491,13 +491,30 @@ def outputs_and_grads(enc: Any, fn: Any, *args: torch.Tensor) -> tuple[torch.Ten
     return out.detach(), {k: p.grad.clone() for k, p in enc.named_parameters()}
 
 
-@pytest.fixture(params=["masked", "sorted"])
-def attend_path(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
-    """The encoder's two ways through the rows: one masked block (small batches, acting) or the
-    agent-steps sorted into blocks of equal attended-row counts (learner batches), here with
-    blocks of at most 5 rows so that a count spans several blocks."""
-    from rllib_ff.modules import agent
+def require_native() -> Any:
+    """The native attention kernel; the test fails if it cannot be built (skipped only when
+    ``RLLIB_FF_NATIVE=0`` turned it off)."""
+    from rllib_ff.modules import native
 
+    if not native.ENABLED:
+        pytest.skip(f"{native.ENV_VAR}=0: the native kernel is off")
+    kernel = native.attend_rows()
+    assert kernel is not None, "the native attention kernel did not build (see the RuntimeWarning)"
+    return kernel
+
+
+@pytest.fixture(params=["masked", "sorted", "native"])
+def attend_path(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """The encoder's three ways through the rows: the native kernel on ragged rows, or its pure-torch
+    path with one masked block (small batches, acting) or with the agent-steps sorted into blocks
+    of equal attended-row counts (learner batches), here with blocks of at most 5 rows so that a
+    count spans several blocks."""
+    from rllib_ff.modules import agent, native
+
+    if request.param == "native":
+        require_native()
+    else:
+        monkeypatch.setattr(native, "ENABLED", False)
     if request.param == "sorted":
         monkeypatch.setattr(agent, "ATTEND_MASKED_MAX", 0)
         monkeypatch.setattr(agent, "ATTEND_ROWS", 5)
@@ -593,6 +610,99 @@ def test_attend_hidden_rows_gradients(path: str) -> None:
     want = torch.autograd.grad(_plain_attend_hidden_rows(*data, blocks, ignore).square().sum(), data[1:])
     for g, w in zip(got, want, strict=True):
         torch.testing.assert_close(g, w)
+
+
+def _plain_attend_ragged_rows(rows, w_first, u, start):
+    """What :class:`_AttendRaggedRows` computes, written with plain differentiable ops."""
+    contexts, weights = [], []
+    for i in range(len(start) - 1):
+        hidden = torch.relu(rows[start[i] : start[i + 1]] @ w_first)  # [c, K]
+        a = torch.softmax(u[:, i] @ hidden.T, -1)  # [heads, c]
+        contexts.append(a @ hidden)
+        weights.append(a.T)
+    return torch.stack(contexts, 1), torch.cat(weights)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_attend_ragged_rows_native_kernel(threads: int) -> None:
+    """The native kernel: its forward and hand-written backward pass torch's gradcheck for every
+    input (float64), also with an agent-step of no rows; in float32 (the learner's) its context,
+    weights and gradients equal the plain ops', and its weights are not differentiable and sum to
+    1 per head and agent-step; with 2 threads (several tasks, ``M`` > the kernel's grain of 64)
+    the results are the same to the last bit as with 1. Bad input is refused with a message."""
+    from rllib_ff.modules import agent
+
+    require_native()
+    old_threads = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        torch.manual_seed(0)
+        counts = torch.tensor([1, 3, 0, 2, 5])
+        start = torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)])
+        f, heads, k = 3, 2, 16  # float64: K = 2 vectors of 8
+        inputs = [
+            torch.randn(*shape, dtype=torch.float64, requires_grad=True)
+            for shape in ((int(start[-1]), f), (f, k), (heads, len(counts), k))
+        ]
+        fn = agent._AttendRaggedRows.apply
+        torch.autograd.gradcheck(lambda *xs: fn(*xs, start, int(counts.max()))[0], inputs)
+
+        m = 300  # several of the kernel's tasks
+        counts = torch.randint(1, 8, (m,))
+        start = torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)])
+        f, heads, k = 5, 4, 32  # float32: K = 2 vectors of 16
+        rows = torch.randn(int(start[-1]), f)
+        params = [torch.randn(f, k, requires_grad=True), torch.randn(heads, m, k, requires_grad=True)]
+        context, weights = fn(rows, *params, start, int(counts.max()))
+        assert not weights.requires_grad and weights.shape == (len(rows), heads)
+        step = torch.repeat_interleave(torch.arange(m), counts)
+        sums = torch.zeros(m, heads).index_add_(0, step, weights)
+        torch.testing.assert_close(sums, torch.ones(m, heads))
+        want_context, want_weights = _plain_attend_ragged_rows(rows, *params, start)
+        torch.testing.assert_close(context, want_context, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(weights, want_weights, rtol=1e-5, atol=1e-6)
+        probe = torch.randn_like(context)
+        got = torch.autograd.grad((context * probe).sum(), params)
+        want = torch.autograd.grad((want_context * probe).sum(), params)
+        for g, w in zip(got, want, strict=True):
+            torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-4)
+        torch.set_num_threads(1)
+        again = torch.autograd.grad((fn(rows, *params, start, int(counts.max()))[0] * probe).sum(), params)
+        for g, a in zip(got, again, strict=True):
+            assert torch.equal(g, a)
+    finally:
+        torch.set_num_threads(old_threads)
+    kernel = require_native()
+    with pytest.raises(RuntimeError, match="start must have M \\+ 1 entries"):
+        kernel.forward(rows, params[0].detach(), params[1].detach(), start[:-1], 7)
+    with pytest.raises(RuntimeError, match="not a multiple of 16"):
+        kernel.forward(rows, torch.randn(f, 24), torch.randn(heads, m, 24), start, 7)
+
+
+def test_native_kernel_width_and_switch(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The encoder takes the native kernel for the widths and dtypes it is compiled for, and the
+    pure-torch path otherwise or when switched off."""
+    from rllib_ff.modules import agent, native
+
+    require_native()
+    assert agent._native_kernel(128, torch.float32) is not None
+    assert agent._native_kernel(64, torch.float64) is not None
+    assert agent._native_kernel(48, torch.float32) is None  # 3 vectors: not compiled
+    assert agent._native_kernel(24, torch.float32) is None  # not whole vectors
+    assert agent._native_kernel(128, torch.float16) is None
+    monkeypatch.setattr(native, "ENABLED", False)
+    assert agent._native_kernel(128, torch.float32) is None
+
+
+def test_ragged_layout_packs_attended_rows_in_order() -> None:
+    """The native kernel's layout: every agent-step's attended rows, in order, and where each starts."""
+    from rllib_ff.modules import agent
+
+    attend = torch.tensor([[1, 0, 1, 0], [1, 1, 1, 1], [1, 0, 0, 0]], dtype=torch.bool)
+    flat, start, max_count = agent._ragged_layout(attend)
+    assert flat.tolist() == [0, 2, 4, 5, 6, 7, 8]
+    assert start.tolist() == [0, 2, 6, 7]
+    assert max_count == 4
 
 
 def test_attend_layout_packs_attended_rows_in_blocks_of_equal_counts(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -128,6 +128,7 @@ from ray.rllib.utils.annotations import override
 from ray.rllib.utils.typing import NetworkType
 from torch import nn
 
+import rllib_ff.modules.native as native
 from rllib_ff.contract import check_n_train
 from rllib_ff.modules.packed_gru import packed_gru, packed_gru_with_frozen
 
@@ -357,6 +358,65 @@ class _AttendHiddenRows(torch.autograd.Function):
         )
 
 
+#: Widths (in vectors of 64 bytes) the native kernel is compiled for; see :func:`_native_kernel`.
+NATIVE_WIDTHS = (1, 2, 4, 8, 16)
+
+
+def _native_kernel(embed_dim: int, dtype: torch.dtype) -> Any | None:
+    """The native attention kernel (:mod:`rllib_ff.modules.native`) if it is on, built, and compiled
+    for this width and dtype (float32: ``embed_dim`` in 16, 32, 64, 128, 256; float64: half
+    those), else None (the pure-torch path)."""
+    if dtype not in (torch.float32, torch.float64):
+        return None
+    lanes = 64 // torch.empty((), dtype=dtype).element_size()
+    if embed_dim % lanes or embed_dim // lanes not in NATIVE_WIDTHS:
+        return None
+    return native.attend_rows()
+
+
+class _AttendRaggedRows(torch.autograd.Function):
+    """:class:`_AttendHiddenRows`' single-query attention over hidden layers, in the native kernel
+    (``rllib_ff/modules/csrc/attend_rows.cpp``), on ragged groups: agent-step ``i`` owns the packed
+    rows ``start[i] : start[i + 1]`` of ``rows [P, F]`` (``start [M + 1]`` int64, at most
+    ``max_count`` rows each). With the folded per-head queries ``u [heads, M, K]`` and ``w_first
+    [F, K]``: ``hidden = relu(rows @ w_first)``, ``weights = softmax(u . hidden)`` over the
+    agent-step's rows, ``context = weights @ hidden``. Returns ``(context [heads, M, K], weights
+    [P, heads])`` (weights not differentiable). The kernel makes each agent-step's hidden layers in
+    cache and drops them; the backward makes them again."""
+
+    @staticmethod
+    def forward(
+        ctx: Any, rows: torch.Tensor, w_first: torch.Tensor, u: torch.Tensor, start: torch.Tensor, max_count: int
+    ) -> Any:
+        kernel = native.attend_rows()
+        context, weights = kernel.forward(rows, w_first, u, start, max_count)
+        ctx.save_for_backward(rows, w_first, u, start, weights)
+        ctx.kernel, ctx.max_count = kernel, max_count
+        ctx.mark_non_differentiable(weights)
+        return context, weights
+
+    @staticmethod
+    def backward(ctx: Any, d_context: torch.Tensor, _d_weights: Any) -> Any:
+        rows, w_first, u, start, weights = ctx.saved_tensors
+        need_rows = ctx.needs_input_grad[0]
+        d_u, d_w, d_rows = ctx.kernel.backward(
+            rows, w_first, u, start, weights, d_context.contiguous(), ctx.max_count, need_rows
+        )
+        return d_rows if need_rows else None, d_w, d_u, None, None
+
+
+def _ragged_layout(attend: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """The native kernel's layout of ``attend [M, E]`` bool: ``(flat, start, max_count)``, ``flat``
+    indexing the ``M * E`` rows of the attended rows, agent-step after agent-step in order;
+    agent-step ``i`` owns ``flat[start[i] : start[i + 1]]``."""
+    m, e = attend.shape
+    count = attend.sum(1)
+    step, row = torch.nonzero(attend, as_tuple=True)
+    start = torch.zeros(m + 1, dtype=torch.long, device=attend.device)
+    torch.cumsum(count, 0, out=start[1:])
+    return step * e + row, start, int(count.max()) if m else 0
+
+
 def _attend_layout(
     attend: torch.Tensor,
 ) -> tuple[torch.Tensor | None, torch.Tensor, list[tuple[int, int]], torch.Tensor | None]:
@@ -390,9 +450,11 @@ def _attend_layout(
 
 class _AttendInputs(NamedTuple):
     """:meth:`_AttentionEncoder.prepare`'s output: ``lead`` batch axes, ``e`` rows per agent-step,
-    ``n_rows = M * e``; the inverse of ``_attend_layout``'s ``order`` (None when it keeps the
-    order), its ``flat, blocks, ignore``; the packed attended rows ``[P, F + k + 1]`` and own rows
-    ``[M, F + k + 1]`` (with the bias column) and ``last_action [M, A]``, in the layout's order."""
+    ``n_rows = M * e``; the rows' layout: with the native kernel, :func:`_ragged_layout`'s ``flat,
+    start, max_count`` (``inverse`` None, ``blocks`` empty, ``ignore`` None), else the inverse of
+    :func:`_attend_layout`'s ``order`` (None when it keeps the order) and its ``flat, blocks,
+    ignore`` (``start`` None); the packed attended rows ``[P, F + k + 1]`` and own rows ``[M, F + k
+    + 1]`` (with the bias column) and ``last_action [M, A]``, in the layout's order."""
 
     lead: torch.Size
     e: int
@@ -401,6 +463,8 @@ class _AttendInputs(NamedTuple):
     flat: torch.Tensor
     blocks: list[tuple[int, int]]
     ignore: torch.Tensor | None
+    start: torch.Tensor | None
+    max_count: int
     rows: torch.Tensor
     own: torch.Tensor
     last_action: torch.Tensor
@@ -438,8 +502,13 @@ class _AttentionEncoder(nn.Module):
         # The own row always counts as present (also guards all-padding learner rows against NaN).
         attend[:, 0] = True
         # Only the rows an agent-step attends are encoded (in-domain MPEv2 Spread: 6 of 14 on
-        # average), packed; see _attend_layout.
-        order, flat, blocks, ignore = _attend_layout(attend)
+        # average), packed: ragged for the native kernel, else as _attend_layout says.
+        start, max_count = None, 0
+        if _native_kernel(self.attn.embed_dim, ent.dtype) is not None:
+            order, blocks, ignore = None, [], None
+            flat, start, max_count = _ragged_layout(attend)
+        else:
+            order, flat, blocks, ignore = _attend_layout(attend)
         # Zero absent rows (a fill, not a product: junk, even inf/nan, in padding never leaks through).
         absent = ~msk.reshape(-1).index_select(0, flat).unsqueeze(1)
         rows = ent.reshape(-1, f).index_select(0, flat).masked_fill_(absent, 0.0)
@@ -463,7 +532,9 @@ class _AttentionEncoder(nn.Module):
         rows = torch.cat([*row_parts, rows.new_ones(rows.shape[0], 1)], dim=-1)
         own = torch.cat([*own_parts, own.new_ones(own.shape[0], 1)], dim=-1)
         inverse = None if order is None else _inverse(order)
-        return _AttendInputs(lead, e, attend.numel(), inverse, flat, blocks, ignore, rows, own, last_action)
+        return _AttendInputs(
+            lead, e, attend.numel(), inverse, flat, blocks, ignore, start, max_count, rows, own, last_action
+        )
 
     def encode(self, prepared: _AttendInputs) -> torch.Tensor:
         """The weighted part, on :meth:`prepare`'s output."""
@@ -478,7 +549,7 @@ class _AttentionEncoder(nn.Module):
         # The own row's hidden layer; its token (the second Linear of it) is never formed: that
         # Linear is folded into the query projection and into fc (see _own_query_attention).
         own_hidden = torch.relu(own @ w_first)
-        x, weights = self._own_query_attention(own_hidden, rows, w_first, p.blocks, p.ignore, last_action)
+        x, weights = self._own_query_attention(own_hidden, rows, w_first, p, last_action)
         if p.inverse is not None:
             x = x.index_select(0, p.inverse)
         if self.record_weights:
@@ -491,17 +562,15 @@ class _AttentionEncoder(nn.Module):
         own_hidden: torch.Tensor,
         rows: torch.Tensor,
         w_first: torch.Tensor,
-        blocks: Sequence[tuple[int, int]],
-        ignore: torch.Tensor | None,
+        layout: _AttendInputs,
         last_action: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``relu(fc(concat(attn(own, tokens, tokens), own, last_action)))`` for the single query
         ``own = W2 own_hidden + b2`` (the own token; ``own_hidden [M, K]``) over the tokens
         ``token(row) = W2 hidden + b2`` of the attended rows, whose hidden layers are ``relu(rows @
-        w_first)`` (``rows [P, F + 1]`` with the bias column, packed in ``blocks`` as
-        :func:`_attend_layout` says, in the order of ``own_hidden`` and ``last_action``; ``W2,
-        b2``: the token MLP's second Linear); and the rows' per-head weights ``[P, heads]`` when
-        recording.
+        w_first)`` (``rows [P, F + 1]`` with the bias column, packed as ``layout`` says, in the order
+        of ``own_hidden`` and ``last_action``; ``W2, b2``: the token MLP's second Linear); and the
+        rows' per-head weights ``[P, heads]`` (with the pure-torch path only when recording).
 
         Same parameters and result as ``nn.MultiheadAttention`` on the tokens, cheaper for one
         query: no token, key or value is computed per row. The key projection and ``W2`` are
@@ -529,9 +598,16 @@ class _AttentionEncoder(nn.Module):
         # [heads, d, K]: keys (with the score scale) and values of hidden layers.
         w_k2 = (w_k @ second.weight).view(heads, d, -1) * (1.0 / math.sqrt(d))
         w_v2 = (w_v @ second.weight).view(heads, d, -1)
-        values, weights = _AttendHiddenRows.apply(
-            rows, w_first, q.view(m, heads, d), w_k2, w_v2, blocks, ignore, self.record_weights
-        )
+        if layout.start is not None:
+            # The native kernel: the folded queries and the value projection as batched GEMMs (one
+            # per head), everything per row in the kernel.
+            u = torch.bmm(q.view(m, heads, d).transpose(0, 1), w_k2)  # [heads, M, K]
+            context, weights = _AttendRaggedRows.apply(rows, w_first, u, layout.start, layout.max_count)
+            values = torch.bmm(context, w_v2.transpose(1, 2)).transpose(0, 1)  # [M, heads, d]
+        else:
+            values, weights = _AttendHiddenRows.apply(
+                rows, w_first, q.view(m, heads, d), w_k2, w_v2, layout.blocks, layout.ignore, self.record_weights
+            )
         values = values.reshape(m, hid)
         b_v2 = w_v @ second.bias + b_v
         if not fold:
