@@ -171,7 +171,6 @@ class QMixer(nn.Module):
         if state.shape[-1] != self.state_dim:
             raise ValueError(f"state has {state.shape[-1]} features, the mixer was built for {self.state_dim}")
         present = _present(q[..., :n], agent_mask)
-        lead = q.shape[:-1]
         if group_states is None:
             w1 = self._w1(state, n)
         else:
@@ -183,7 +182,7 @@ class QMixer(nn.Module):
             present = torch.cat([present, present], dim=-1)
         q = torch.where(present, q, torch.zeros_like(q))
         keep = present.unsqueeze(-1).to(q.dtype)  # [.., n, 1]
-        w_final = self.hyper_w_final(state).reshape(*lead, self.embed_dim, 1)
+        w_final = self.hyper_w_final(state)  # [.., embed]
         if self.activation == "abs":
             w1 = w1.abs()
             w_final = w_final.abs()
@@ -195,9 +194,11 @@ class QMixer(nn.Module):
         w1 = w1 * keep  # absent agents' rows contribute nothing
 
         b1 = self.hyper_b1(state)  # [.., embed]
-        hidden = nn.functional.elu(torch.einsum("...n,...ne->...e", q, w1) + b1)
-        q_tot = torch.einsum("...e,...eo->...o", hidden, w_final) + self.V(state)
-        return q_tot.squeeze(-1)
+        # Per-step products of a few agents by embed (and embed by 1) as broadcast multiply-sums:
+        # einsum makes them batched GEMMs of one row each, ~2x slower forward and backward on CPU.
+        hidden = nn.functional.elu((q.unsqueeze(-1) * w1).sum(-2) + b1)
+        q_tot = (hidden * w_final).sum(-1) + self.V(state).squeeze(-1)
+        return q_tot
 
     def _w1(self, state: torch.Tensor, n: int) -> torch.Tensor:
         """The first ``n`` agents' rows of the raw first mixing matrix, ``[.., n, embed]``."""
