@@ -694,6 +694,47 @@ def test_native_kernel_width_and_switch(monkeypatch: pytest.MonkeyPatch) -> None
     assert agent._native_kernel(128, torch.float32) is None
 
 
+def test_native_stale_build_lock_is_removed(tmp_path: Any) -> None:
+    """A build lock left by a killed build (older than STALE_LOCK_S) is removed, a fresh one (a
+    build under way in another process) is kept, a missing one is nothing to do."""
+    import os
+    import time
+
+    from rllib_ff.modules import native
+
+    lock = tmp_path / "lock"
+    assert not native.clear_stale_lock(tmp_path)
+    lock.touch()
+    assert not native.clear_stale_lock(tmp_path) and lock.exists()
+    old = time.time() - native.STALE_LOCK_S - 5
+    os.utime(lock, (old, old))
+    assert native.clear_stale_lock(tmp_path) and not lock.exists()
+
+
+def test_native_build_failure_warns_and_falls_back(monkeypatch: pytest.MonkeyPatch) -> None:
+    """When the kernel cannot be built the loader warns, naming the error and the switch, and
+    returns None, and the attention encoder still runs (its pure-torch path)."""
+    from torch.utils import cpp_extension
+
+    from rllib_ff.modules import agent, native
+
+    def fail(**kwargs: Any) -> None:
+        raise RuntimeError("no compiler here")
+
+    native._build.cache_clear()
+    monkeypatch.setattr(native, "ENABLED", True)
+    monkeypatch.setattr(cpp_extension, "load", fail)
+    try:
+        with pytest.warns(RuntimeWarning, match="no compiler here.*RLLIB_FF_NATIVE=0"):
+            assert native.attend_rows() is None
+        assert agent._native_kernel(128, torch.float32) is None
+        enc = agent._AttentionEncoder(6, 5, 32, 16, 4)
+        out = enc(torch.randn(3, 7, 6), torch.ones(3, 7, dtype=torch.bool), torch.zeros(3, 5))
+        assert out.shape == (3, 16) and torch.isfinite(out).all()
+    finally:
+        native._build.cache_clear()  # the next caller builds (loads) the real kernel again
+
+
 def test_ragged_layout_packs_attended_rows_in_order() -> None:
     """The native kernel's layout: every agent-step's attended rows, in order, and where each starts."""
     from rllib_ff.modules import agent

@@ -16,6 +16,9 @@ computes the same values and gradients more slowly (about half the attention upd
 - ``RLLIB_FF_NATIVE=0`` in the environment turns it off (nothing is built); :data:`ENABLED` is
   the switch in-process (the tests run both paths).
 - A failed build warns once per process, naming the error, and leaves the torch path on.
+- torch's build lock (a ``lock`` file in the build folder) is left behind by a build that was
+  killed, and makes every later build wait for ever; one older than :data:`STALE_LOCK_S` is
+  removed before building.
 """
 
 from __future__ import annotations
@@ -24,12 +27,13 @@ import hashlib
 import os
 import platform
 import shutil
+import time
 import warnings
 from functools import cache
 from pathlib import Path
 from typing import Any
 
-__all__ = ["ENABLED", "ENV_VAR", "SOURCE", "attend_rows"]
+__all__ = ["ENABLED", "ENV_VAR", "SOURCE", "STALE_LOCK_S", "attend_rows", "clear_stale_lock"]
 
 #: Environment variable: ``0`` (or ``false``/``no``/``off``) turns the native kernel off.
 ENV_VAR = "RLLIB_FF_NATIVE"
@@ -39,6 +43,20 @@ SOURCE = Path(__file__).with_name("csrc") / "attend_rows.cpp"
 ENABLED: bool = os.environ.get(ENV_VAR, "1").strip().lower() not in ("0", "false", "no", "off")
 
 _CFLAGS = ("-O3", "-march=native", "-ffp-contract=fast")
+#: Seconds after which a build lock counts as left behind (a build takes about a minute).
+STALE_LOCK_S = 600.0
+
+
+def clear_stale_lock(build_dir: str | os.PathLike, *, max_age_s: float = STALE_LOCK_S) -> bool:
+    """Remove ``build_dir/lock`` if it is older than ``max_age_s`` seconds; True if it removed one."""
+    lock = Path(build_dir) / "lock"
+    try:
+        if time.time() - lock.stat().st_mtime > max_age_s:
+            lock.unlink()
+            return True
+    except FileNotFoundError:
+        pass
+    return False
 
 
 def _cpu_signature() -> str:
@@ -66,9 +84,9 @@ def _build() -> Any | None:
         digest = hashlib.sha256(
             SOURCE.read_bytes() + " ".join(_CFLAGS).encode() + _cpu_signature().encode()
         ).hexdigest()[:12]
-        return cpp_extension.load(
-            name=f"rllib_ff_attend_rows_{digest}", sources=[str(SOURCE)], extra_cflags=list(_CFLAGS), verbose=False
-        )
+        name = f"rllib_ff_attend_rows_{digest}"
+        clear_stale_lock(cpp_extension._get_build_directory(name, verbose=False))
+        return cpp_extension.load(name=name, sources=[str(SOURCE)], extra_cflags=list(_CFLAGS), verbose=False)
     except Exception as err:  # no compiler, no ninja, a compile error: the torch path still works
         warnings.warn(
             f"rllib_ff: the native attention kernel ({SOURCE.name}) could not be built, so the attention backbone "
