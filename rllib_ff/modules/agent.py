@@ -50,12 +50,16 @@ Networks
   evaluated and only for the rows the agent-step attends: the token's second Linear and the key
   and value projections are folded into the single query, and (for learner batches) the output
   projection into ``fc`` (exact up to float rounding; see
-  ``_AttentionEncoder._own_query_attention``); learner batches
-  are sorted by their agent-steps' number of attended rows, so that every block of
-  ``_AttendHiddenRows`` holds agent-steps of one count and no ignored row (``_attend_layout``);
-  and the rows' hidden layers are made, used and dropped block by block, never stored: the
-  backward makes them again (on a 2-core CPU the update is bound by memory traffic, not
-  arithmetic).
+  ``_AttentionEncoder._own_query_attention``); and the rows' hidden layers are made, used and
+  dropped, never stored: the backward makes them again (on a 2-core CPU the update is bound by
+  memory traffic, not arithmetic). That per-row part runs in a native C++ kernel
+  (``csrc/attend_rows.cpp``, compiled on first use by :mod:`rllib_ff.modules.native`; about 1.25x
+  faster for the whole Spread update) on each agent-step's attended rows, one agent-step at a
+  time (``_AttendRaggedRows``). Without the kernel (no compiler, ``RLLIB_FF_NATIVE=0``, or widths
+  it is not compiled for: ``attn_embed_dim`` not 16, 32, 64, 128 or 256) the same values and
+  gradients come from torch ops: learner batches are sorted by their agent-steps' number of
+  attended rows, so that every block of ``_AttendHiddenRows`` holds agent-steps of one count and
+  no ignored row (``_attend_layout``), and acting batches are one masked block.
 
 Batches
 -------
