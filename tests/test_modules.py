@@ -680,18 +680,20 @@ def test_attend_ragged_rows_native_kernel(threads: int) -> None:
 
 
 def test_native_kernel_width_and_switch(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The encoder takes the native kernel for the widths and dtypes it is compiled for, and the
-    pure-torch path otherwise or when switched off."""
+    """The encoder takes the native kernel for the widths and dtypes it is compiled for, on the CPU,
+    and the pure-torch path otherwise (other widths and dtypes, a GPU) or when switched off."""
     from rllib_ff.modules import agent, native
 
     require_native()
-    assert agent._native_kernel(128, torch.float32) is not None
-    assert agent._native_kernel(64, torch.float64) is not None
-    assert agent._native_kernel(48, torch.float32) is None  # 3 vectors: not compiled
-    assert agent._native_kernel(24, torch.float32) is None  # not whole vectors
-    assert agent._native_kernel(128, torch.float16) is None
+    cpu = torch.device("cpu")
+    assert agent._native_kernel(128, torch.float32, cpu) is not None
+    assert agent._native_kernel(64, torch.float64, cpu) is not None
+    assert agent._native_kernel(48, torch.float32, cpu) is None  # 3 vectors: not compiled
+    assert agent._native_kernel(24, torch.float32, cpu) is None  # not whole vectors
+    assert agent._native_kernel(128, torch.float16, cpu) is None
+    assert agent._native_kernel(128, torch.float32, torch.device("meta")) is None  # not the CPU (a GPU)
     monkeypatch.setattr(native, "ENABLED", False)
-    assert agent._native_kernel(128, torch.float32) is None
+    assert agent._native_kernel(128, torch.float32, cpu) is None
 
 
 def test_native_stale_build_lock_is_removed(tmp_path: Any) -> None:
@@ -727,7 +729,7 @@ def test_native_build_failure_warns_and_falls_back(monkeypatch: pytest.MonkeyPat
     try:
         with pytest.warns(RuntimeWarning, match="no compiler here.*RLLIB_FF_NATIVE=0"):
             assert native.attend_rows() is None
-        assert agent._native_kernel(128, torch.float32) is None
+        assert agent._native_kernel(128, torch.float32, torch.device("cpu")) is None
         enc = agent._AttentionEncoder(6, 5, 32, 16, 4)
         out = enc(torch.randn(3, 7, 6), torch.ones(3, 7, dtype=torch.bool), torch.zeros(3, 5))
         assert out.shape == (3, 16) and torch.isfinite(out).all()

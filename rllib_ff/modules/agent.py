@@ -55,8 +55,8 @@ Networks
   memory traffic, not arithmetic). That per-row part runs in a native C++ kernel
   (``csrc/attend_rows.cpp``, compiled on first use by :mod:`rllib_ff.modules.native`; about 1.25x
   faster for the whole Spread update) on each agent-step's attended rows, one agent-step at a
-  time (``_AttendRaggedRows``). Without the kernel (no compiler, ``RLLIB_FF_NATIVE=0``, or widths
-  it is not compiled for: ``attn_embed_dim`` not 16, 32, 64, 128 or 256) the same values and
+  time (``_AttendRaggedRows``). Without the kernel (no compiler, ``RLLIB_FF_NATIVE=0``, a GPU, or
+  widths it is not compiled for: ``attn_embed_dim`` not 16, 32, 64, 128 or 256) the same values and
   gradients come from torch ops: learner batches are sorted by their agent-steps' number of
   attended rows, so that every block of ``_AttendHiddenRows`` holds agent-steps of one count and
   no ignored row (``_attend_layout``), and acting batches are one masked block.
@@ -366,11 +366,11 @@ class _AttendHiddenRows(torch.autograd.Function):
 NATIVE_WIDTHS = (1, 2, 4, 8, 16)
 
 
-def _native_kernel(embed_dim: int, dtype: torch.dtype) -> Any | None:
+def _native_kernel(embed_dim: int, dtype: torch.dtype, device: torch.device) -> Any | None:
     """The native attention kernel (:mod:`rllib_ff.modules.native`) if it is on, built, and compiled
-    for this width and dtype (float32: ``embed_dim`` in 16, 32, 64, 128, 256; float64: half
-    those), else None (the pure-torch path)."""
-    if dtype not in (torch.float32, torch.float64):
+    for this width, dtype and device (the CPU; float32: ``embed_dim`` in 16, 32, 64, 128, 256;
+    float64: half those), else None (the pure-torch path, e.g. on a GPU learner)."""
+    if device.type != "cpu" or dtype not in (torch.float32, torch.float64):
         return None
     lanes = 64 // torch.empty((), dtype=dtype).element_size()
     if embed_dim % lanes or embed_dim // lanes not in NATIVE_WIDTHS:
@@ -508,7 +508,7 @@ class _AttentionEncoder(nn.Module):
         # Only the rows an agent-step attends are encoded (in-domain MPEv2 Spread: 6 of 14 on
         # average), packed: ragged for the native kernel, else as _attend_layout says.
         start, max_count = None, 0
-        if _native_kernel(self.attn.embed_dim, ent.dtype) is not None:
+        if _native_kernel(self.attn.embed_dim, ent.dtype, ent.device) is not None:
             order, blocks, ignore = None, [], None
             flat, start, max_count = _ragged_layout(attend)
         else:
