@@ -581,6 +581,28 @@ def loss_and_grads(learner, batch: dict[str, np.ndarray]) -> tuple[float, dict[A
     return out[TD_LOSS], spy.raw
 
 
+def test_native_attention_update_equals_torch_path(dims, monkeypatch: pytest.MonkeyPatch) -> None:
+    """One attention update on a fixed batch gives the same loss and gradients (1e-5) with the
+    native kernel (rllib_ff.modules.native) as with the pure-torch path it replaces."""
+    from rllib_ff.modules import agent, native
+
+    if not native.ENABLED:
+        pytest.skip(f"{native.ENV_VAR}=0: the native kernel is off")
+    learner = make_learner(backbone="attention", rnn_input_dim=16, rnn_hidden_dim=16, attn_embed_dim=32, n_heads=4)
+    assert agent._native_kernel(32, torch.float32, torch.device("cpu")) is not None, "the kernel did not build"
+    long = make_episode(dims, presence(dims, 6, {0: (0, 6), 1: (2, 6), 2: (0, 3), 3: (5, 6)}), seed=21)
+    short = make_episode(dims, presence(dims, 3, {0: (0, 3), 4: (1, 3), 2: (0, 0)}), terminated=True, seed=22)
+    batch = stack_episodes([long, short, long])
+    loss, grads = loss_and_grads(learner, batch)
+    monkeypatch.setattr(native, "ENABLED", False)
+    torch_loss, torch_grads = loss_and_grads(learner, batch)
+    assert loss == pytest.approx(torch_loss, rel=1e-5, abs=1e-5)
+    assert grads.keys() == torch_grads.keys()
+    for k in grads:  # 1e-5 of each parameter's largest gradient (some are ~1e-5 themselves)
+        scale = float(torch_grads[k].abs().max())
+        torch.testing.assert_close(grads[k], torch_grads[k], rtol=1e-5, atol=1e-5 * scale)
+
+
 @pytest.mark.parametrize("backbone", ["mlp", "attention"])
 def test_packed_unroll_matches_stepwise_reference(dims, backbone: str) -> None:
     """The packed unroll (present steps only) gives the loss and gradients of the slow reference
