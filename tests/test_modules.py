@@ -629,10 +629,11 @@ def test_attend_ragged_rows_native_kernel(threads: int) -> None:
     input (float64), also with an agent-step of no rows; in float32 (the learner's) its context,
     weights and gradients equal the plain ops', and its weights are not differentiable and sum to
     1 per head and agent-step; with 2 threads (several tasks, ``M`` > the kernel's grain of 64)
-    the results are the same to the last bit as with 1. Bad input is refused with a message."""
+    the results are the same to the last bit as with 1. Bad input (start of the wrong length,
+    decreasing, or past the rows; widths it is not compiled for) is refused with a message."""
     from rllib_ff.modules import agent
 
-    require_native()
+    kernel = require_native()
     old_threads = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
@@ -645,7 +646,7 @@ def test_attend_ragged_rows_native_kernel(threads: int) -> None:
             for shape in ((int(start[-1]), f), (f, k), (heads, len(counts), k))
         ]
         fn = agent._AttendRaggedRows.apply
-        torch.autograd.gradcheck(lambda *xs: fn(*xs, start, int(counts.max()))[0], inputs)
+        torch.autograd.gradcheck(lambda *xs: fn(*xs, start, kernel)[0], inputs)
 
         m = 300  # several of the kernel's tasks
         counts = torch.randint(1, 8, (m,))
@@ -653,7 +654,7 @@ def test_attend_ragged_rows_native_kernel(threads: int) -> None:
         f, heads, k = 5, 4, 32  # float32: K = 2 vectors of 16
         rows = torch.randn(int(start[-1]), f)
         params = [torch.randn(f, k, requires_grad=True), torch.randn(heads, m, k, requires_grad=True)]
-        context, weights = fn(rows, *params, start, int(counts.max()))
+        context, weights = fn(rows, *params, start, kernel)
         assert not weights.requires_grad and weights.shape == (len(rows), heads)
         step = torch.repeat_interleave(torch.arange(m), counts)
         sums = torch.zeros(m, heads).index_add_(0, step, weights)
@@ -667,16 +668,20 @@ def test_attend_ragged_rows_native_kernel(threads: int) -> None:
         for g, w in zip(got, want, strict=True):
             torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-4)
         torch.set_num_threads(1)
-        again = torch.autograd.grad((fn(rows, *params, start, int(counts.max()))[0] * probe).sum(), params)
+        again = torch.autograd.grad((fn(rows, *params, start, kernel)[0] * probe).sum(), params)
         for g, a in zip(got, again, strict=True):
             assert torch.equal(g, a)
     finally:
         torch.set_num_threads(old_threads)
-    kernel = require_native()
+    w, u = params[0].detach(), params[1].detach()
     with pytest.raises(RuntimeError, match="start must have M \\+ 1 entries"):
-        kernel.forward(rows, params[0].detach(), params[1].detach(), start[:-1], 7)
+        kernel.forward(rows, w, u, start[:-1])
     with pytest.raises(RuntimeError, match="not a multiple of 16"):
-        kernel.forward(rows, torch.randn(f, 24), torch.randn(heads, m, 24), start, 7)
+        kernel.forward(rows, torch.randn(f, 24), torch.randn(heads, m, 24), start)
+    with pytest.raises(RuntimeError, match="start must be non-decreasing"):
+        kernel.forward(rows, w, u, start.flip(0).contiguous().clamp(max=len(rows)))
+    with pytest.raises(RuntimeError, match="start must index rows"):
+        kernel.forward(rows, w, u, start + 1)
 
 
 def test_native_kernel_width_and_switch(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -742,10 +747,9 @@ def test_ragged_layout_packs_attended_rows_in_order() -> None:
     from rllib_ff.modules import agent
 
     attend = torch.tensor([[1, 0, 1, 0], [1, 1, 1, 1], [1, 0, 0, 0]], dtype=torch.bool)
-    flat, start, max_count = agent._ragged_layout(attend)
+    flat, start = agent._ragged_layout(attend)
     assert flat.tolist() == [0, 2, 4, 5, 6, 7, 8]
     assert start.tolist() == [0, 2, 6, 7]
-    assert max_count == 4
 
 
 def test_attend_layout_packs_attended_rows_in_blocks_of_equal_counts(monkeypatch: pytest.MonkeyPatch) -> None:

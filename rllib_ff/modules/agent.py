@@ -381,21 +381,20 @@ def _native_kernel(embed_dim: int, dtype: torch.dtype, device: torch.device) -> 
 class _AttendRaggedRows(torch.autograd.Function):
     """:class:`_AttendHiddenRows`' single-query attention over hidden layers, in the native kernel
     (``rllib_ff/modules/csrc/attend_rows.cpp``), on ragged groups: agent-step ``i`` owns the packed
-    rows ``start[i] : start[i + 1]`` of ``rows [P, F]`` (``start [M + 1]`` int64, at most
-    ``max_count`` rows each). With the folded per-head queries ``u [heads, M, K]`` and ``w_first
-    [F, K]``: ``hidden = relu(rows @ w_first)``, ``weights = softmax(u . hidden)`` over the
-    agent-step's rows, ``context = weights @ hidden``. Returns ``(context [heads, M, K], weights
-    [P, heads])`` (weights not differentiable). The kernel makes each agent-step's hidden layers in
-    cache and drops them; the backward makes them again."""
+    rows ``start[i] : start[i + 1]`` of ``rows [P, F]`` (``start [M + 1]`` int64, non-decreasing),
+    ``kernel`` the built :mod:`rllib_ff.modules.native` kernel. With the folded per-head queries
+    ``u [heads, M, K]`` and ``w_first [F, K]``: ``hidden = relu(rows @ w_first)``, ``weights =
+    softmax(u . hidden)`` over the agent-step's rows, ``context = weights @ hidden``. Returns
+    ``(context [heads, M, K], weights [P, heads])`` (weights not differentiable). The kernel makes
+    each agent-step's hidden layers in cache and drops them; the backward makes them again."""
 
     @staticmethod
     def forward(
-        ctx: Any, rows: torch.Tensor, w_first: torch.Tensor, u: torch.Tensor, start: torch.Tensor, max_count: int
+        ctx: Any, rows: torch.Tensor, w_first: torch.Tensor, u: torch.Tensor, start: torch.Tensor, kernel: Any
     ) -> Any:
-        kernel = native.attend_rows()
-        context, weights = kernel.forward(rows, w_first, u, start, max_count)
+        context, weights = kernel.forward(rows, w_first, u, start)
         ctx.save_for_backward(rows, w_first, u, start, weights)
-        ctx.kernel, ctx.max_count = kernel, max_count
+        ctx.kernel = kernel
         ctx.mark_non_differentiable(weights)
         return context, weights
 
@@ -403,14 +402,12 @@ class _AttendRaggedRows(torch.autograd.Function):
     def backward(ctx: Any, d_context: torch.Tensor, _d_weights: Any) -> Any:
         rows, w_first, u, start, weights = ctx.saved_tensors
         need_rows = ctx.needs_input_grad[0]
-        d_u, d_w, d_rows = ctx.kernel.backward(
-            rows, w_first, u, start, weights, d_context.contiguous(), ctx.max_count, need_rows
-        )
+        d_u, d_w, d_rows = ctx.kernel.backward(rows, w_first, u, start, weights, d_context.contiguous(), need_rows)
         return d_rows if need_rows else None, d_w, d_u, None, None
 
 
-def _ragged_layout(attend: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, int]:
-    """The native kernel's layout of ``attend [M, E]`` bool: ``(flat, start, max_count)``, ``flat``
+def _ragged_layout(attend: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The native kernel's layout of ``attend [M, E]`` bool: ``(flat, start)``, ``flat``
     indexing the ``M * E`` rows of the attended rows, agent-step after agent-step in order;
     agent-step ``i`` owns ``flat[start[i] : start[i + 1]]``."""
     m, e = attend.shape
@@ -418,7 +415,7 @@ def _ragged_layout(attend: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, in
     step, row = torch.nonzero(attend, as_tuple=True)
     start = torch.zeros(m + 1, dtype=torch.long, device=attend.device)
     torch.cumsum(count, 0, out=start[1:])
-    return step * e + row, start, int(count.max()) if m else 0
+    return step * e + row, start
 
 
 def _attend_layout(
@@ -454,11 +451,12 @@ def _attend_layout(
 
 class _AttendInputs(NamedTuple):
     """:meth:`_AttentionEncoder.prepare`'s output: ``lead`` batch axes, ``e`` rows per agent-step,
-    ``n_rows = M * e``; the rows' layout: with the native kernel, :func:`_ragged_layout`'s ``flat,
-    start, max_count`` (``inverse`` None, ``blocks`` empty, ``ignore`` None), else the inverse of
-    :func:`_attend_layout`'s ``order`` (None when it keeps the order) and its ``flat, blocks,
-    ignore`` (``start`` None); the packed attended rows ``[P, F + k + 1]`` and own rows ``[M, F + k
-    + 1]`` (with the bias column) and ``last_action [M, A]``, in the layout's order."""
+    ``n_rows = M * e``; the rows' layout: with the native ``kernel``, :func:`_ragged_layout`'s
+    ``flat, start`` (``inverse`` None, ``blocks`` empty, ``ignore`` None), else (``kernel`` and
+    ``start`` None) the inverse of :func:`_attend_layout`'s ``order`` (None when it keeps the
+    order) and its ``flat, blocks, ignore``; the packed attended rows ``[P, F + k + 1]`` and own
+    rows ``[M, F + k + 1]`` (with the bias column) and ``last_action [M, A]``, in the layout's
+    order."""
 
     lead: torch.Size
     e: int
@@ -467,8 +465,8 @@ class _AttendInputs(NamedTuple):
     flat: torch.Tensor
     blocks: list[tuple[int, int]]
     ignore: torch.Tensor | None
+    kernel: Any | None
     start: torch.Tensor | None
-    max_count: int
     rows: torch.Tensor
     own: torch.Tensor
     last_action: torch.Tensor
@@ -507,10 +505,11 @@ class _AttentionEncoder(nn.Module):
         attend[:, 0] = True
         # Only the rows an agent-step attends are encoded (in-domain MPEv2 Spread: 6 of 14 on
         # average), packed: ragged for the native kernel, else as _attend_layout says.
-        start, max_count = None, 0
-        if _native_kernel(self.attn.embed_dim, ent.dtype, ent.device) is not None:
+        start = None
+        kernel = _native_kernel(self.attn.embed_dim, ent.dtype, ent.device)
+        if kernel is not None:
             order, blocks, ignore = None, [], None
-            flat, start, max_count = _ragged_layout(attend)
+            flat, start = _ragged_layout(attend)
         else:
             order, flat, blocks, ignore = _attend_layout(attend)
         # Zero absent rows (a fill, not a product: junk, even inf/nan, in padding never leaks through).
@@ -537,7 +536,7 @@ class _AttentionEncoder(nn.Module):
         own = torch.cat([*own_parts, own.new_ones(own.shape[0], 1)], dim=-1)
         inverse = None if order is None else _inverse(order)
         return _AttendInputs(
-            lead, e, attend.numel(), inverse, flat, blocks, ignore, start, max_count, rows, own, last_action
+            lead, e, attend.numel(), inverse, flat, blocks, ignore, kernel, start, rows, own, last_action
         )
 
     def encode(self, prepared: _AttendInputs) -> torch.Tensor:
@@ -602,11 +601,11 @@ class _AttentionEncoder(nn.Module):
         # [heads, d, K]: keys (with the score scale) and values of hidden layers.
         w_k2 = (w_k @ second.weight).view(heads, d, -1) * (1.0 / math.sqrt(d))
         w_v2 = (w_v @ second.weight).view(heads, d, -1)
-        if layout.start is not None:
+        if layout.kernel is not None:
             # The native kernel: the folded queries and the value projection as batched GEMMs (one
             # per head), everything per row in the kernel.
             u = torch.bmm(q.view(m, heads, d).transpose(0, 1), w_k2)  # [heads, M, K]
-            context, weights = _AttendRaggedRows.apply(rows, w_first, u, layout.start, layout.max_count)
+            context, weights = _AttendRaggedRows.apply(rows, w_first, u, layout.start, layout.kernel)
             values = torch.bmm(context, w_v2.transpose(1, 2)).transpose(0, 1)  # [M, heads, d]
         else:
             values, weights = _AttendHiddenRows.apply(

@@ -3,12 +3,12 @@
 :func:`attend_rows` returns the compiled ``csrc/attend_rows.cpp`` (single-query attention over
 ragged groups of token hidden layers, forward and backward; see that file), or None when it is
 turned off or cannot be built; :mod:`rllib_ff.modules.agent` then takes its pure-torch path, which
-computes the same values and gradients more slowly (about half the attention update's speed on a
-2-core CPU).
+computes the same values and gradients more slowly (Spread's attention update about 1.25x
+slower on a 2-core CPU).
 
 - Built with ``torch.utils.cpp_extension.load`` (a C++17 compiler and ninja; ninja comes with the
   project's dependencies) into torch's extension cache (``$TORCH_EXTENSIONS_DIR``, default
-  ``~/.cache/torch_extensions``): about a minute once per machine, then a load in milliseconds in
+  ``~/.cache/torch_extensions``): about 40 s once per machine, then a load in milliseconds in
   every process (processes building at the same time wait for the first).
 - Compiled for the building CPU (``-march=native``); the extension's name carries a digest of its
   source, flags and this CPU's model and flags, so machines sharing a home folder never load a

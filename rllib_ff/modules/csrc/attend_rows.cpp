@@ -8,6 +8,8 @@
 //   scores_hj = u[h, i] . h_j,   a_hj = softmax_j(scores_hj),   context[h, i] = sum_j a_hj h_j.
 // forward  -> context [H, M, K], weights a [P, H].
 // backward (d_context [H, M, K]) -> d_u [H, M, K], d_w [F, K], and d_rows [P, F] when asked.
+// start must be non-decreasing within [0, P]; the buffers are sized by the most rows of one
+// agent-step, taken from start itself.
 //
 // Why a kernel: per agent-step these are products of a few rows (c ~ 5) by K = 128, which batched
 // GEMM libraries run at a few GFLOP/s; here each agent-step's hidden layers are made in an
@@ -183,8 +185,9 @@ void dispatch_width(int64_t K, Fn&& fn) {
   }
 }
 
-void check_inputs(const torch::Tensor& rows, const torch::Tensor& w, const torch::Tensor& u,
-                  const torch::Tensor& start) {
+// Checks the inputs and returns the most rows of one agent-step (the size of the kernels' buffers).
+int64_t check_inputs(const torch::Tensor& rows, const torch::Tensor& w, const torch::Tensor& u,
+                     const torch::Tensor& start) {
   TORCH_CHECK(rows.dim() == 2 && w.dim() == 2 && u.dim() == 3 && start.dim() == 1, "attend_rows: bad ranks");
   TORCH_CHECK(rows.size(1) == w.size(0) && u.size(2) == w.size(1), "attend_rows: rows, w and u do not fit");
   TORCH_CHECK(start.size(0) == u.size(1) + 1, "attend_rows: start must have M + 1 entries");
@@ -194,11 +197,20 @@ void check_inputs(const torch::Tensor& rows, const torch::Tensor& w, const torch
   TORCH_CHECK(rows.is_contiguous() && w.is_contiguous() && u.is_contiguous() && start.is_contiguous(),
               "attend_rows: inputs must be contiguous");
   TORCH_CHECK(rows.device().is_cpu(), "attend_rows: CPU tensors only");
+  const int64_t* s = start.data_ptr<int64_t>();
+  const int64_t M = u.size(1);
+  TORCH_CHECK(s[0] >= 0 && s[M] <= rows.size(0), "attend_rows: start must index rows (0 <= start <= P)");
+  int64_t max_c = 0;
+  for (int64_t i = 0; i < M; ++i) {
+    TORCH_CHECK(s[i + 1] >= s[i], "attend_rows: start must be non-decreasing");
+    max_c = std::max(max_c, s[i + 1] - s[i]);
+  }
+  return max_c;
 }
 
 std::vector<torch::Tensor> attend_forward(const torch::Tensor& rows, const torch::Tensor& w, const torch::Tensor& u,
-                                          const torch::Tensor& start, int64_t max_c) {
-  check_inputs(rows, w, u, start);
+                                          const torch::Tensor& start) {
+  const int64_t max_c = check_inputs(rows, w, u, start);
   const int64_t P = rows.size(0), F = rows.size(1), K = w.size(1), H = u.size(0), M = u.size(1);
   auto ctx = torch::empty({H, M, K}, u.options());
   auto wts = torch::empty({P, H}, u.options());
@@ -214,10 +226,12 @@ std::vector<torch::Tensor> attend_forward(const torch::Tensor& rows, const torch
 
 std::vector<torch::Tensor> attend_backward(const torch::Tensor& rows, const torch::Tensor& w, const torch::Tensor& u,
                                            const torch::Tensor& start, const torch::Tensor& wts,
-                                           const torch::Tensor& dctx, int64_t max_c, bool need_rows) {
-  check_inputs(rows, w, u, start);
+                                           const torch::Tensor& dctx, bool need_rows) {
+  const int64_t max_c = check_inputs(rows, w, u, start);
   TORCH_CHECK(dctx.sizes() == u.sizes() && dctx.is_contiguous(), "attend_rows: d_context must be contiguous like u");
-  TORCH_CHECK(wts.is_contiguous() && wts.size(0) == rows.size(0), "attend_rows: bad weights");
+  TORCH_CHECK(wts.dim() == 2 && wts.size(0) == rows.size(0) && wts.size(1) == u.size(0) && wts.is_contiguous() &&
+                  wts.scalar_type() == u.scalar_type(),
+              "attend_rows: weights must be the forward's [P, H]");
   const int64_t F = rows.size(1), K = w.size(1), H = u.size(0), M = u.size(1);
   auto du = torch::empty_like(u);
   auto dw = torch::empty({F, K}, w.options());
