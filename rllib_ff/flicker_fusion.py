@@ -13,6 +13,13 @@ except the one that belongs to the env being run (``intra_max``, read from it):
 - ``count_caps``: per type the cap table ``{n_reset: (c_init, c_intra)}`` or None (a type that is
   never dropped); None as a whole: the reference's default tables.
 
+What the MLP backbone reads follows from ``mode`` (:attr:`FlickerFusionSpec.mlp_rows`): with
+domain-aware evaluation the kept rows never exceed ``n_train`` per type, so the MLP reads the
+first ``n_train[l]`` rows of every block (the in-domain input width); the "without DA" ablation
+keeps up to all present rows, so its MLP reads every capacity row (``type_caps``), as the
+reference's no-DA MLP does: out of domain the extra entities it keeps land on input rows that
+were zero throughout training (which is what the ablation measures).
+
 The rules themselves are :mod:`rllib_ff.connectors.entity_dropout`'s. The spec is built once, from
 the env (:class:`rllib_ff.contract.EnvInfo`) and the algorithm's FlickerFusion settings
 (:meth:`FlickerFusionSpec.build`); it travels with every checkpoint inside the agent module's
@@ -82,6 +89,12 @@ class FlickerFusionSpec:
             train_draw=settings.get("train_draw", TRAIN_DRAWS[0]),
             count_caps=info.count_caps,
         )
+
+    @property
+    def mlp_rows(self) -> tuple[int, ...]:
+        """Rows per type block the MLP backbone reads: ``n_train`` (domain-aware), ``type_caps``
+        (``mode="uniform"``, the "without DA" ablation; see the module docstring)."""
+        return self.type_caps if self.mode == "uniform" else self.n_train
 
     # ------------------------------------------------------------------ storage
     def to_dict(self) -> dict[str, Any]:

@@ -7,8 +7,9 @@ Each domain runs ``--episodes`` episodes with ``rllib_ff.evaluate`` (the agent R
 the evaluation entry window, episode ``i`` reset with seed ``seed + i``). Prints one row per
 domain (team return mean +- std, min, max, episodes, parameters) and writes ``--out`` atomically
 (temp file + rename) as JSON. The parameter column is the agent network's parameter count: one
-module for every domain, so it is equal across domains (plain QMIX-MLP reads every capacity slot,
-FlickerFusion-MLP ``N_train`` rows per type, so their counts differ). ``--dropout`` (default
+module for every domain, so it is equal across domains (plain QMIX-MLP and the "without DA"
+FlickerFusion-MLP read every capacity slot, FlickerFusion-MLP ``N_train`` rows per type, so their
+counts differ). ``--dropout`` (default
 ``auto``: FlickerFusion checkpoints get their evaluation-time dropout, others none) overrides the
 entity dropout in front of the agent network for analysis: ``none``, ``domain_aware`` /
 ``uniform`` (that evaluation rule in each domain, for any checkpoint), ``train`` (FlickerFusion's

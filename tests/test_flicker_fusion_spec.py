@@ -8,6 +8,7 @@ from pathlib import Path
 import mpev2
 import numpy as np
 import pytest
+import torch
 
 from rllib_ff.checkpoints import load_trained_agent
 from rllib_ff.connectors import DropoutLayout
@@ -97,3 +98,34 @@ def test_checkpoints_written_before_the_spec_was_stored_still_evaluate_with_it()
 
     actions = RecurrentModulePolicy(ff.module).act(list(obs), stacked)
     assert len(actions) == len(obs) and all(0 <= a < 5 for a in actions)
+
+
+def test_noda_mlp_reads_the_extra_entities_its_uniform_count_keeps() -> None:
+    """The "without DA" MLP reads every capacity row (the reference's no-DA input width): out of
+    domain the rows past ``n_train`` that its uniform count keeps reach the network's input; the
+    domain-aware MLP reads ``n_train`` rows, and its rule never keeps more."""
+    noda = build_config("spread", "ff_mlp_noda", overrides=TINY)
+    spec = noda.flicker_fusion_spec()
+    assert spec.mlp_rows == spec.type_caps == (7, 7) and spec.n_train == (4, 4)
+    assert build_config("spread", "ff_mlp", overrides=TINY).flicker_fusion_spec().mlp_rows == (4, 4)
+    module = noda.get_multi_rl_module_spec(inference_only=True).build()["agent"]
+    assert module.mlp_rows == [7, 7]
+    env = mpev2.MPEv2Env({"env": "spread", "domain": "ood2", "evaluation": True})
+    transform = spec.obs_transform(env)
+    beyond = 0
+    for seed in range(20):
+        obs, _ = env.reset(seed=seed)
+        transform.start_episode()
+        stacked = {k: np.stack([o[k] for o in obs.values()]) for k in next(iter(obs.values()))}
+        kept = transform(stacked, np.random.default_rng(seed))
+        # Rows 4..6 of the target block (rows 11..13): kept targets past n_train.
+        beyond += int(kept["entity_mask"][:, 11:].sum())
+        prepared = module.nets["encoder"].prepare(
+            torch.as_tensor(kept["entities"]),
+            torch.as_tensor(kept["entity_mask"]) != 0,
+            torch.as_tensor(kept["last_action"]),
+        )
+        n_f = kept["entities"].shape[-1]
+        target_rows = prepared[:, 11 * n_f : 14 * n_f]
+        assert bool((target_rows.abs().sum(-1) > 0).eq(torch.as_tensor(kept["entity_mask"][:, 11:].sum(-1) > 0)).all())
+    assert beyond > 0  # the check has teeth: some kept targets lie past n_train

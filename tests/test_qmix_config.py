@@ -153,10 +153,14 @@ def test_widths_reach_the_agent_module() -> None:
     # Plain QMIX-MLP reads every capacity slot; FlickerFusion's MLP n_train packed rows per type.
     assert mc["mlp_rows"] == [7, 7] and mc["n_train"] == [4, 4]
     assert base().flicker_fusion(enabled=True).agent_model_config()["mlp_rows"] == [4, 4]
+    # The "without DA" ablation keeps up to every present row out of domain: its MLP reads them all.
+    noda = base().flicker_fusion(enabled=True, mode="uniform").agent_model_config()
+    assert noda["mlp_rows"] == [7, 7] and noda["flicker_fusion"]["mode"] == "uniform"
 
 
 def test_plain_and_ff_mlp_parameter_counts() -> None:
-    """One module per method for every domain: plain QMIX-MLP's first layer reads 14 rows, FF's 8."""
+    """One module per method for every domain: plain QMIX-MLP's first layer reads 14 rows, FF's 8,
+    FF without DA (uniform evaluation counts) 14 like plain QMIX-MLP."""
     from rllib_ff.evaluation import count_parameters
 
     def n_params(cfg: QMIXConfig) -> int:
@@ -165,6 +169,7 @@ def test_plain_and_ff_mlp_parameter_counts() -> None:
     plain, ff = n_params(base()), n_params(base().flicker_fusion(enabled=True))
     info = base().env_info()
     assert plain - ff == (14 - 8) * info.n_features * 8  # rnn_input_dim = 8
+    assert n_params(base().flicker_fusion(enabled=True, mode="uniform")) == plain
 
 
 @pytest.mark.parametrize("value", [None, 1, "yes"])

@@ -517,8 +517,9 @@ class QMIXConfig(AlgorithmConfig):
 
     def agent_model_config(self) -> dict[str, Any]:
         """The agent module's ``model_config``. The MLP reads ``mlp_rows[l]`` rows of every type block:
-        with FlickerFusion ``n_train`` (its packed kept rows, the in-domain size), without it every
-        capacity slot (plain QMIX-MLP; absent entities are zero rows)."""
+        with FlickerFusion the spec's :attr:`~rllib_ff.flicker_fusion.FlickerFusionSpec.mlp_rows`
+        (``n_train``, its packed kept rows, the in-domain size; the "without DA" ablation: every
+        capacity row), without it every capacity slot (plain QMIX-MLP; absent entities are zero rows)."""
         info = self.env_info()
         spec = self.flicker_fusion_spec()
         return {
@@ -530,7 +531,7 @@ class QMIXConfig(AlgorithmConfig):
             "relative_features": self.relative_features,
             "type_caps": list(info.type_caps),
             "n_train": list(info.n_train),
-            "mlp_rows": list(info.type_caps) if spec is None else list(spec.n_train),
+            "mlp_rows": list(info.type_caps) if spec is None else list(spec.mlp_rows),
             MODEL_CONFIG_KEY: None if spec is None else spec.to_dict(),
         }
 
