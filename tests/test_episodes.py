@@ -212,6 +212,7 @@ def closed_form(cfg: dict, t_len: int, truncated: bool) -> dict[str, np.ndarray]
         EpisodeCols.ACTIONS: actions,
         EpisodeCols.REWARD: (REWARD_OFFSET + np.arange(t_len)).astype(np.float32),
         EpisodeCols.TERMINATED: terminated,
+        EpisodeCols.TRUNCATED: ~terminated & (np.arange(t_len) == t_len - 1),
         EpisodeCols.FILLED: np.ones(t_len, bool),
         EpisodeCols.ENTITY_TYPE: ENTITY_TYPE,
     }
@@ -229,6 +230,7 @@ def check_dtypes_and_shapes(arr: dict[str, np.ndarray], t_len: int, n: int, e: i
         EpisodeCols.ACTIONS: ((t_len, n), np.int64),
         EpisodeCols.REWARD: ((t_len,), np.float32),
         EpisodeCols.TERMINATED: ((t_len,), np.bool_),
+        EpisodeCols.TRUNCATED: ((t_len,), np.bool_),
         EpisodeCols.FILLED: ((t_len,), np.bool_),
         EpisodeCols.ENTITY_TYPE: ((e,), np.int8),
     }
@@ -430,6 +432,7 @@ def fake_episode(t_len: int, marker: float, n: int = 2) -> dict[str, np.ndarray]
         EpisodeCols.ACTIONS: np.full((t_len, n), 3, np.int64),
         EpisodeCols.REWARD: np.full(t_len, marker, np.float32),
         EpisodeCols.TERMINATED: np.zeros(t_len, bool),
+        EpisodeCols.TRUNCATED: np.arange(t_len) == t_len - 1,
         EpisodeCols.FILLED: np.ones(t_len, bool),
         EpisodeCols.ENTITY_TYPE: ENTITY_TYPE.copy(),
     }

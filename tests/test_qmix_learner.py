@@ -20,13 +20,16 @@ import pytest
 import torch
 from conftest import MINI_WIDTHS, batch_dims
 from mpev2 import Keys
+from mpev2.pettingzoo_env import TEAM_RETURN
 from ray.rllib.core.columns import Columns
 from ray.rllib.utils.metrics import ALL_MODULES
 
 import rllib_ff  # noqa: F401 - registers the mpev2/<env> ids
+from rllib_ff.examples.coop_env import AGENTS, TwoStepGame
 from rllib_ff.modules import QF_PREDS
 from rllib_ff.qmix.constants import AGENT_MODULE, GRAD_NORM, MIXER_MODULE, TARGET_MEAN, TD_LOSS
 from rllib_ff.qmix.episodes import EpisodeCols as C
+from rllib_ff.qmix.episodes import episode_to_arrays
 from rllib_ff.qmix.qmix import QMIXConfig
 from rllib_ff.qmix.replay import stack_episodes
 from rllib_ff.qmix.torch.qmix_torch_learner import standardize_rewards
@@ -97,6 +100,8 @@ def make_episode(
     actions = rng.integers(0, a, (t_len, n)) * active[:-1]
     term = np.zeros(t_len, bool)
     term[-1] = terminated
+    trunc = np.zeros(t_len, bool)
+    trunc[-1] = not terminated  # ended by the time limit
     return {
         C.OBS_ENTITIES: obs_ent,
         C.OBS_ENTITY_MASK: entity_mask,
@@ -108,6 +113,7 @@ def make_episode(
         C.ACTIONS: actions.astype(np.int64),
         C.REWARD: rng.normal(size=t_len).astype(np.float32),
         C.TERMINATED: term,
+        C.TRUNCATED: trunc,
         C.FILLED: np.ones(t_len, bool),
         C.ENTITY_TYPE: dims["entity_type"].copy(),
     }
@@ -193,8 +199,17 @@ def patch_agent_q(monkeypatch, learner, q_live: np.ndarray, q_target: np.ndarray
     monkeypatch.setattr(learner, "_agent_q_pair", lambda b: (_agent_q(b, target=False), _agent_q(b, target=True)))
 
 
-def hand_targets(batch: dict[str, np.ndarray], q_live: np.ndarray, q_target: np.ndarray, *, double_q: bool):
-    """``y [B, T]`` and VDN ``Q_tot [B, T]`` computed with explicit loops."""
+def hand_targets(
+    batch: dict[str, np.ndarray],
+    q_live: np.ndarray,
+    q_target: np.ndarray,
+    *,
+    double_q: bool,
+    bootstrap_truncation: bool = False,
+):
+    """``y [B, T]`` and VDN ``Q_tot [B, T]`` computed with explicit loops (no bootstrap term where the
+    episode terminated, nor, unless ``bootstrap_truncation``, where it was truncated)."""
+    done = batch[C.TERMINATED] if bootstrap_truncation else batch[C.TERMINATED] | batch[C.TRUNCATED]
     b, t_len = batch[C.REWARD].shape
     n = q_live.shape[2]
     y = np.zeros((b, t_len))
@@ -208,7 +223,7 @@ def hand_targets(batch: dict[str, np.ndarray], q_live: np.ndarray, q_target: np.
                     boot += q_target[i, t + 1, a, int(np.argmax(sel))]
                 if batch[C.ACTIVE][i, t, a]:
                     q_tot[i, t] += q_live[i, t, a, batch[C.ACTIONS][i, t, a]]
-            y[i, t] = batch[C.REWARD][i, t] + GAMMA * (1.0 - batch[C.TERMINATED][i, t]) * boot
+            y[i, t] = batch[C.REWARD][i, t] + GAMMA * (1.0 - done[i, t]) * boot
     return y, q_tot
 
 
@@ -290,11 +305,16 @@ def test_terminated_kills_bootstrap(dims, monkeypatch) -> None:
     last[C.FILLED][0, T - 1] = True
     assert loss_only(learner, last)[TARGET_MEAN] == pytest.approx(float(batch[C.REWARD][0, T - 1]), abs=1e-6)
 
-    # Not terminated: the same step bootstraps from the target network's Q at t = T.
+    # Truncated at the time limit: by default (the reference's rule) no bootstrap either; with
+    # bootstrap_truncation the same step bootstraps from the target network's Q at t = T.
     trunc = copy_batch(last)
     trunc[C.TERMINATED][0, T - 1] = False
-    y, _ = hand_targets(trunc, q_live, q_target, double_q=True)
-    got = loss_only(learner, trunc)[TARGET_MEAN]
+    trunc[C.TRUNCATED][0, T - 1] = True
+    assert loss_only(learner, trunc)[TARGET_MEAN] == pytest.approx(float(batch[C.REWARD][0, T - 1]), abs=1e-6)
+    boot = make_learner(mixer="vdn", bootstrap_truncation=True)
+    patch_agent_q(monkeypatch, boot, q_live, q_target)
+    y, _ = hand_targets(trunc, q_live, q_target, double_q=True, bootstrap_truncation=True)
+    got = loss_only(boot, trunc)[TARGET_MEAN]
     assert got == pytest.approx(y[0, T - 1], abs=1e-5)
     assert abs(got - float(batch[C.REWARD][0, T - 1])) > 1e-3
 
@@ -637,3 +657,73 @@ def test_slot_with_two_spans_uses_the_reference(dims, monkeypatch) -> None:
     monkeypatch.setattr(learner, "_agent_q_reference", spy)
     loss_only(learner, batch)
     assert sorted(calls) == [False, True]
+
+
+# ---------------------------------------------------------------------------- the time limit
+class ThreeStepLimit(TwoStepGame):
+    """Two agents, reward 1 every step, ended by a time limit after 3 steps (truncated, never
+    terminated): the env of the ``bootstrap_truncation`` test."""
+
+    T_MAX = 3
+
+    def step(self, action_dict: dict) -> tuple[dict, dict, dict, dict, dict]:
+        acts = {aid: int(action_dict[aid]) for aid in AGENTS}
+        self._t += 1
+        self._return += 1.0
+        limit = self._t == self.T_MAX
+        if limit:
+            self.agents = []
+        terms = {**dict.fromkeys(AGENTS, False), "__all__": False}
+        truncs = {**dict.fromkeys(AGENTS, limit), "__all__": limit}
+        infos = {aid: {TEAM_RETURN: self._return} for aid in AGENTS}
+        return self._obs(acts), dict.fromkeys(AGENTS, 1.0), terms, truncs, infos
+
+
+@pytest.mark.parametrize("bootstrap_truncation", [False, True])
+def test_time_limit_is_terminal_unless_bootstrap_truncation(bootstrap_truncation: bool) -> None:
+    """An episode of a 3-step env, sampled by RLlib's runner and converted as training does: its
+    last TD target is the reward alone by default (the time limit is terminal, the reference's
+    rule), and reward + gamma * Q_tot_target(s_3) with ``bootstrap_truncation=True``; the first two
+    targets bootstrap either way."""
+    from ray.rllib.env.multi_agent_env_runner import MultiAgentEnvRunner
+
+    cfg = (
+        QMIXConfig()
+        .environment(ThreeStepLimit)
+        .env_runners(num_env_runners=0, num_envs_per_env_runner=1)
+        .training(
+            train_batch_size=1,
+            **MINI_WIDTHS,
+            gamma=GAMMA,
+            reward_standardization=False,
+            bootstrap_truncation=bootstrap_truncation,
+        )
+        .debugging(seed=0)
+    )
+    cfg.validate()
+    assert QMIXConfig().bootstrap_truncation is False  # the default: the reference's rule
+    runner = MultiAgentEnvRunner(config=cfg)
+    try:
+        (episode,) = runner.sample(num_episodes=1, explore=True)
+    finally:
+        runner.stop()
+    arrays = episode_to_arrays(episode, agent_ids=list(AGENTS))
+    assert arrays[C.TRUNCATED].tolist() == [False, False, True] and not arrays[C.TERMINATED].any()
+    torch.manual_seed(0)
+    learner = cfg.build_learner()
+    # Perturb the target mixer so that Q_tot_target(s) cannot be 0 by accident.
+    with torch.no_grad():
+        for p in learner.module[MIXER_MODULE]._require_target().parameters():
+            p.add_(0.5)
+    targets = []
+    for t in range(3):
+        one = stack_episodes([arrays])
+        one[C.FILLED][:] = False
+        one[C.FILLED][0, t] = True
+        targets.append(loss_only(learner, one)[TARGET_MEAN])
+    for t in range(2):
+        assert abs(targets[t] - 1.0) > 1e-3, f"step {t} must bootstrap"
+    if bootstrap_truncation:
+        assert abs(targets[2] - 1.0) > 1e-3
+    else:
+        assert targets[2] == pytest.approx(1.0, abs=1e-6)

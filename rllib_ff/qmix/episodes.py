@@ -27,6 +27,8 @@ key                    shape               dtype    meaning
 ``reward``             ``[T]``             float32  team reward of env step ``t -> t+1``
 ``terminated``         ``[T]``             bool     True only at ``T-1`` and only if the episode
                                                     ended by termination (not truncation)
+``truncated``          ``[T]``             bool     True only at ``T-1`` and only if the episode
+                                                    ended by truncation (the env's time limit)
 ``filled``             ``[T]``             bool     all True (the replay pads with False)
 ``entity_type``        ``[E]``             int8     type index per entity row (constant)
 =====================  ==================  =======  ==================================================
@@ -84,13 +86,14 @@ class EpisodeCols:
     ACTIONS = "actions"
     REWARD = "reward"
     TERMINATED = "terminated"
+    TRUNCATED = "truncated"
     FILLED = "filled"
     ENTITY_TYPE = "entity_type"
 
     #: Keys with a leading ``T+1`` (observation-time) axis.
     OBS_TIME = (OBS_ENTITIES, OBS_ENTITY_MASK, OBS_LAST_ACTION, STATE, STATE_MASK, PRESENT, ACTIVE)
     #: Keys with a leading ``T`` (transition-time) axis.
-    STEP_TIME = (ACTIONS, REWARD, TERMINATED, FILLED)
+    STEP_TIME = (ACTIONS, REWARD, TERMINATED, TRUNCATED, FILLED)
     #: Keys without a time axis.
     STATIC = (ENTITY_TYPE,)
     #: Keys with an agent-slot axis (axis 1 of an episode, axis 2 of a replay batch).
@@ -210,8 +213,10 @@ def episode_to_arrays(episode: MultiAgentEpisode, *, agent_ids: Sequence[str]) -
             "no team reward to read; episode_to_arrays needs simultaneous moves (every present agent acts every step)"
         )
     terminated = np.zeros(t_len, bool)
+    truncated = np.zeros(t_len, bool)
     if t_len:
-        terminated[-1] = bool(episode.is_terminated and not episode.is_truncated)
+        truncated[-1] = bool(episode.is_truncated)
+        terminated[-1] = not truncated[-1]  # a finished episode ends by one or the other
     return {
         EpisodeCols.OBS_ENTITIES: obs_ent,
         EpisodeCols.OBS_ENTITY_MASK: obs_mask,
@@ -223,6 +228,7 @@ def episode_to_arrays(episode: MultiAgentEpisode, *, agent_ids: Sequence[str]) -
         EpisodeCols.ACTIONS: actions,
         EpisodeCols.REWARD: reward,
         EpisodeCols.TERMINATED: terminated,
+        EpisodeCols.TRUNCATED: truncated,
         EpisodeCols.FILLED: np.ones(t_len, bool),
         EpisodeCols.ENTITY_TYPE: np.asarray(first_obs[Keys.ENTITY_TYPE][0], dtype=np.int8).copy(),
     }

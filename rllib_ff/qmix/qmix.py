@@ -15,8 +15,9 @@ every agent; the mixer (``MIXER_MODULE``) is a learner-only module. Each ``train
 3. once the replay holds ``train_batch_size`` episodes, runs ``num_updates_per_iteration``
    (default 8, the reference's ``training_iters``) updates on batches of ``train_batch_size``
    episodes (rewards z-scored over the batch when ``reward_standardization``, double-Q 1-step TD,
-   RMSprop, gradient clipping), then calls the learner's ``after_gradient_based_update``, which
-   copies the target networks every ``target_network_update_freq`` episodes;
+   the time limit terminal unless ``bootstrap_truncation``, RMSprop, gradient clipping), then
+   calls the learner's ``after_gradient_based_update``, which copies the target networks every
+   ``target_network_update_freq`` episodes;
 4. broadcasts the new weights and the scheduled epsilon.
 
 Training knobs follow RLlib's DQN names where one exists: ``lr``, ``gamma``, ``double_q``,
@@ -28,7 +29,12 @@ agent and mixer gradients together; ``"norm"`` per tensor; ``"value"`` elementwi
 
 Defaults are the reference code's (the paper's appendix agrees): RMSprop (alpha 0.99, eps 1e-5),
 lr 3e-4, gamma 0.99, grad-norm clip 10, target copy every 200 episodes, replay 5000 episodes,
-batch 32 episodes, 8 updates per sampled batch, reward standardization on; agent widths
+batch 32 episodes, 8 updates per sampled batch, reward standardization on, the time limit
+terminal (``bootstrap_truncation=False``: an episode's last transition has no bootstrap term,
+whether it ended by termination or by truncation at the env's time limit; the reference's
+pymarl runner marks the time-limit step terminal, since MPEv2's envs report no
+``episode_limit``; ``True`` bootstraps from the final observation at truncation, the textbook
+treatment of a time limit that is not part of the task); agent widths
 ``rnn_input_dim`` (fc before the GRU) and ``rnn_hidden_dim`` (GRU), attention embed 128 with 4
 heads; mixer embed 32, hypernet embed 128. ``tune_configs/defaults/`` holds the per-(env, method)
 values.
@@ -171,6 +177,7 @@ class QMIXConfig(AlgorithmConfig):
         self.train_batch_size = 32  # episodes per update
         self.num_updates_per_iteration = 8  # gradient updates per sampled batch (reference: training_iters)
         self.reward_standardization = True  # z-score the batch's rewards before the TD target
+        self.bootstrap_truncation = False  # the time limit is terminal (the reference's TD target)
         self.rmsprop_alpha = 0.99
         self.rmsprop_eps = 1e-5
         # Model.
@@ -215,6 +222,7 @@ class QMIXConfig(AlgorithmConfig):
         target_network_update_freq: int | None = NotProvided,
         num_updates_per_iteration: int | None = NotProvided,
         reward_standardization: bool | None = NotProvided,
+        bootstrap_truncation: bool | None = NotProvided,
         num_episodes_per_sample: int | None = NotProvided,
         overlap_sampling: bool | None = NotProvided,
         rmsprop_alpha: float | None = NotProvided,
@@ -428,7 +436,7 @@ class QMIXConfig(AlgorithmConfig):
         positive("rmsprop_eps", integer=False)
         if not _is_number(self.rmsprop_alpha) or not 0.0 < self.rmsprop_alpha <= 1.0:
             raise ValueError(f"QMIXConfig.rmsprop_alpha must be a number in (0, 1], got {self.rmsprop_alpha!r}")
-        for field in ("double_q", "overlap_sampling", "store_buffer_in_checkpoints"):
+        for field in ("double_q", "bootstrap_truncation", "overlap_sampling", "store_buffer_in_checkpoints"):
             if not isinstance(getattr(self, field), bool):
                 raise ValueError(f"QMIXConfig.{field} must be a bool (true/false), got {getattr(self, field)!r}")
         try:  # the env runner derives every reset's seed from it: fail here, not on the runner

@@ -17,6 +17,7 @@ common:
   train_batch_size: 32  # episodes per update
   num_updates_per_iteration: 8  # gradient updates per sampled batch of parallel episodes (reference: training_iters)
   reward_standardization: true  # z-score the batch's rewards before the TD target (reference: on)
+  bootstrap_truncation: false  # the time limit is terminal: no bootstrap on the last step (reference: so)
   num_envs_per_env_runner: 8  # parallel envs (reference: batch_size_run)
   mixer: qmix  # monotonic hypernetwork mixer
   mixing_embed_dim: 32  # mixer embedding size

@@ -3,14 +3,16 @@
 Batch (numpy, from the replay; B episodes, T steps, N agent slots, E entity rows, F features,
 A actions): observations ``[B, T+1, N, ...]``, ``actions [B, T, N]``, ``reward [B, T]``,
 ``active [B, T+1, N]`` (the agent acts at t), ``present [B, T+1, N]`` (it has an observation),
-``terminated [B, T]``, ``filled [B, T]``, ``state [B, T+1, E, F]``, ``state_mask [B, T+1, E]``.
+``terminated [B, T]``, ``truncated [B, T]``, ``filled [B, T]``, ``state [B, T+1, E, F]``, ``state_mask [B, T+1, E]``.
 
 Rewards: with ``reward_standardization`` (default) the batch's rewards are z-scored over all its
 filled steps, ``r <- (r - mean) / (std + 1e-5)`` (``std`` with Bessel's correction, as
 ``torch.std``; the reference code's), before the TD target; see :func:`standardize_rewards`.
 
 Loss: ``Q_tot(t) = mix(Q_a(tau_t, u_t) for active a, s_t)``;
-``y_t = r_t + gamma (1 - terminated_t) mix_target(Q_target_a(tau_{t+1}, u*) for active a, s_{t+1})``
+``y_t = r_t + gamma (1 - done_t) mix_target(Q_target_a(tau_{t+1}, u*) for active a, s_{t+1})``, where
+``done_t`` is ``terminated_t`` or, unless ``bootstrap_truncation``, ``truncated_t`` (the time limit is
+terminal, as in the reference code; :func:`done_steps`)
 with ``u* = argmax Q_a(tau_{t+1})`` of the live network when ``double_q`` (else argmax of the
 target); squared TD error averaged over filled steps with at least one active agent. An agent
 appearing at t starts from a fresh GRU state; absent agents contribute nothing.
@@ -232,7 +234,8 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
         q_tot = mixer.mix(chosen, state[:, :-1], active[:, :-1])
         with torch.no_grad():
             next_tot = mixer.mix_target(next_q, state[:, 1:], active[:, 1:])
-            not_done = 1.0 - b[C.TERMINATED].float()
+            done = done_steps(b[C.TERMINATED].bool(), b[C.TRUNCATED].bool(), self.config.bootstrap_truncation)
+            not_done = 1.0 - done.float()
             reward = b[C.REWARD].float()
             if self.config.reward_standardization:
                 reward = standardize_rewards(reward, b[C.FILLED].bool())
@@ -278,6 +281,13 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
         self.apply_gradients(grads)
         for key, value in stats.items():
             self.metrics.log_value((ALL_MODULES, key), value, window=1)
+
+
+def done_steps(terminated: torch.Tensor, truncated: torch.Tensor, bootstrap_truncation: bool) -> torch.Tensor:
+    """``[B, T]`` bool: the steps whose TD target has no bootstrap term: ``terminated`` alone with
+    ``bootstrap_truncation``, else ``terminated | truncated`` (the time-limit step counts as
+    terminal, as the reference's pymarl runner has it)."""
+    return terminated if bootstrap_truncation else terminated | truncated
 
 
 #: Added to the standard deviation of :func:`standardize_rewards` (the reference code's).
