@@ -21,6 +21,7 @@ from mpev2.core import (
     velocity_control,
 )
 from mpev2.domains import Domain
+from mpev2.scenarios import SCENARIOS
 
 
 def world(*types: EntityType, caps=None) -> World:
@@ -195,6 +196,69 @@ def test_boundary_positions_on_the_square():
     assert on_edge.all() and (np.abs(p) <= 2.0 + 1e-12).all()
     edges = np.stack([np.isclose(p[:, 1], 2), np.isclose(p[:, 0], 2), np.isclose(p[:, 1], -2), np.isclose(p[:, 0], -2)])
     assert (edges.mean(axis=1) > 0.2).all()  # all four edges used
+
+
+class _Short(_GoalBot):
+    """Two steps per episode: entry steps are drawn from {0, 1} in training; bots stand still."""
+
+    t_max = 2
+    scripted = ()
+
+    def scripted_goals(self, world: World, rng: np.random.Generator) -> None:
+        return None
+
+
+def test_entry_drawn_at_step_0_never_happens_and_at_s_shows_after_s_steps():
+    # The reference implementation increments its step counter before it processes the entries
+    # drawn for that count: an entry drawn at 0 never happens, one drawn at 1 shows after step 1.
+    dom = Domain("d", {"agent": 1, "bot": 1}, {"bot": 1}).validated(("agent", "bot"))
+    sim = Simulation(_Short(np.zeros((2, 2))), dom, {"agent": 1, "bot": 2}, evaluation=False)
+    bots_after = []
+    for seed in range(400):
+        sim.reset(np.random.default_rng(seed))
+        counts = []
+        for _ in range(2):
+            sim.step(np.zeros(1, dtype=np.int64))
+            counts.append(len(sim.world.slots(1)))
+        assert counts in ([1, 1], [2, 2]), counts
+        if counts[0] == 2:
+            assert sim.world.spawn_step[sim.world.slots(1)].tolist() == [-1, 1]
+        bots_after.append(counts[0])
+    share = np.mean(np.array(bots_after) == 2)  # drawn at 1 (half the episodes): entered
+    assert 0.4 < share < 0.6, share
+
+
+def test_entries_land_on_the_square_at_0_98_bound_except_adversary():
+    # The reference implementation: set_pos_random(entity, boundary * 0.98) in Spread (agents),
+    # Tag, Guard, Repel and Hunt; Adversary's agents and adversaries on the boundary itself.
+    rng = np.random.default_rng(0)
+    for name, types in mpev2.ENTITY_TYPES.items():
+        sc = SCENARIOS[name]()
+        for t in types:
+            if (name, t) in {("spread", "target"), ("adversary", "target"), ("adversary", "decoy")}:
+                continue  # placed inside the area (their own rules)
+            p = sc.entry_positions(t, 2000, rng)
+            scale = 1.0 if name == "adversary" else 0.98
+            edge = scale * sc.bound
+            assert np.isclose(np.abs(p).max(axis=1), edge).all(), (name, t)
+            assert p.min() < -edge + 0.01 and p.max() > edge - 0.01, (name, t)
+            sides = [np.isclose(p[:, 1], edge), np.isclose(p[:, 0], edge)]
+            sides += [np.isclose(p[:, 1], -edge), np.isclose(p[:, 0], -edge)]
+            assert all(0.2 < s.mean() < 0.3 for s in sides), (name, t)  # the four sides alike
+
+
+def test_entering_entities_spawn_on_the_entry_square_in_an_episode():
+    env = mpev2.parallel_env("tag", "ood2")
+    seen = 0
+    for seed in range(10):
+        env.reset(seed=seed)
+        w = env.sim.world
+        while env.agents:
+            env.step(dict.fromkeys(env.agents, 0))
+            new = w.slots(1)[w.spawn_step[w.slots(1)] == w.t]
+            seen += len(new)
+            assert np.isclose(np.abs(w.pos[new]).max(axis=1), 0.98 * 2.0).all()
+    assert seen >= 10
 
 
 def test_capacity_exceeded_names_type():

@@ -86,7 +86,7 @@ def test_counts_and_entry_windows(pair, evaluation):
             for t in types:
                 assert counts[t] >= prev[t]  # nothing leaves in the paper's domains
                 if counts[t] > prev[t]:
-                    entry_steps.append(step)
+                    entry_steps.append(step + 1)  # an entry drawn at s shows after s steps
             # A new agent appears in the observations of the step it entered at.
             new_ids = set(obs) - prev_ids
             assert len(new_ids) == counts["agent"] - prev["agent"]
@@ -97,15 +97,16 @@ def test_counts_and_entry_windows(pair, evaluation):
             (ilo, ihi), (alo, ahi) = row[t]
             assert ilo <= init[t] <= ihi, (t, init[t])
             added = prev[t] - init[t]
-            assert alo <= added <= ahi, (t, added)
+            # In training an entry drawn at step 0 never happens: fewer than intra.lo is possible.
+            assert (alo if evaluation else 0) <= added <= ahi, (t, added)
             seen_init[t].add(init[t])
             seen_intra[t].add(added)
     for t in types:  # the whole ranges get used, not just one value
         (ilo, ihi), (alo, ahi) = row[t]
         assert seen_init[t] == set(range(ilo, ihi + 1)), t
-        assert seen_intra[t] == set(range(alo, ahi + 1)), t
+        assert set(range(alo, ahi + 1)) <= seen_intra[t] <= set(range(0 if evaluation else alo - 1, ahi + 1)), t
     if entry_steps:
-        assert lo <= min(entry_steps) and max(entry_steps) < hi
+        assert max(lo, 1) <= min(entry_steps) and max(entry_steps) < hi
         if evaluation:  # uniform over the window: both ends are reached over many entries
             assert min(entry_steps) < lo + 15 and max(entry_steps) >= hi - 15
 

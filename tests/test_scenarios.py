@@ -75,10 +75,10 @@ def test_reward_equals_spec_formula(env_name, domain):
     checked = []
 
     def check(env, r):
-        # The reward of step t is computed on the state after the physics of step t and before
-        # the entities entering at t (they take part from the next step).
+        # A step's reward is computed on the state after its physics and before the entities
+        # entering after it (spawn_step == world.t; they take part from the next step).
         w = env.sim.world
-        if w.spawn_step[w.present].max(initial=-1) == w.t - 1:
+        if w.spawn_step[w.present].max(initial=-1) == w.t:
             return
         checked.append(r)
         assert r == pytest.approx(spec_reward(env_name, w, env.scenario.bound), rel=1e-9, abs=1e-9)

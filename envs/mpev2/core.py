@@ -47,6 +47,22 @@ of types in :attr:`Scenario.overlap_free`, entities are then visited in type ord
 lists them) and slot order, and each one's position is re-drawn (from the same distribution),
 up to ``PLACEMENT_TRIES = 100`` draws in all, until it overlaps (``|p_i - p_j| <= r_i + r_j``)
 no entity of the group visited before it; after 100 draws the last one is kept.
+
+Mid-episode entries and leaves
+------------------------------
+Every added (or leaving) entity gets its own event step ``s``, drawn uniformly from ``[0, t_max)``
+in training and ``[10, t_max - 10)`` at evaluation. The event happens right after the physics
+and the reward of the step that brings the step count ``world.t`` to ``s`` (the observation that
+step returns shows it), so an event drawn at ``s = 0`` never happens: the reference
+implementation (``flickerfusion305/FlickerFusion``, ``src/envs/mpe_fluid``) compares its step
+counter, incremented before its entries are processed, with the drawn steps. An entering entity
+takes part in the physics and the reward from the next step on; a leaving one is seen for the
+last time in that observation and is removed before the next physics.
+
+Entering entities appear on the square ``|x| = s_e B`` or ``|y| = s_e B`` (one of the four sides
+uniformly, then a uniform point along it), with ``s_e`` = :attr:`Scenario.entry_scale`, 0.98 by
+default as in the reference implementation; a scenario may place some types elsewhere
+(:meth:`Scenario.entry_positions`).
 """
 
 from __future__ import annotations
@@ -87,6 +103,8 @@ class Keys:
 EVAL_WINDOW_MARGIN = 10
 #: Draws per entity in the overlap-free reset placement (see the module docstring).
 PLACEMENT_TRIES = 100
+#: Entering entities appear on the square ``|x| = 0.98 B or |y| = 0.98 B`` (module docstring).
+ENTRY_SCALE = 0.98
 
 
 @dataclass(frozen=True)
@@ -126,6 +144,8 @@ class Scenario:
     scripted: tuple[str, ...] = ()
     #: Groups of types whose reset positions are re-drawn until free of overlaps (module docstring).
     overlap_free: tuple[tuple[str, ...], ...] = ()
+    #: Entering entities appear on the square of half-side ``entry_scale * bound``.
+    entry_scale: float = ENTRY_SCALE
 
     def reset(self, world: World, rng: np.random.Generator) -> None:
         """Called after the initial entities are placed (scenario-owned state lives here)."""
@@ -135,8 +155,8 @@ class Scenario:
         return rng.uniform(-self.bound, self.bound, size=(n, 2))
 
     def entry_positions(self, type_name: str, n: int, rng: np.random.Generator) -> np.ndarray:
-        """Positions ``(n, 2)`` of entities added mid-episode (default: on the boundary square)."""
-        return boundary_positions(self.bound, n, rng)
+        """Positions ``(n, 2)`` of entities added mid-episode (default: on the entry square)."""
+        return boundary_positions(self.entry_scale * self.bound, n, rng)
 
     def on_spawn(self, world: World, slots: np.ndarray, rng: np.random.Generator) -> None:
         """Called after entities enter mid-episode (e.g. to give a new target a goal)."""
@@ -155,7 +175,7 @@ class Scenario:
 
 
 def boundary_positions(bound: float, n: int, rng: np.random.Generator) -> np.ndarray:
-    """Uniform points on the boundary square ``|x| = B or |y| = B`` (paper ``x_intra``).
+    """Uniform points on the square ``|x| = bound or |y| = bound`` (paper ``x_intra``).
 
     Edge ``e``: 0 top (y = B), 1 right (x = B), 2 bottom (y = -B), 3 left (x = -B).
     """
@@ -350,7 +370,7 @@ class Simulation:
         domain: the validated :class:`Domain`.
         capacity: slots per type name (>= what ``domain`` can spawn).
         evaluation: use the evaluation entry window ``[10, t_max - 10)`` instead of
-            ``[0, t_max)``.
+            ``[0, t_max)`` (an event drawn at step 0 never happens, see the module docstring).
     """
 
     def __init__(self, scenario: Scenario, domain: Domain, capacity: Mapping[str, int], *, evaluation: bool) -> None:
@@ -392,7 +412,8 @@ class Simulation:
                 events.append((int(s), len(events), l, 1))
             for s in rng.integers(lo, hi, size=n_out):
                 events.append((int(s), len(events), l, -1))
-        self.events = sorted(events)
+        # An event at step s happens when world.t == s; world.t is never 0 after a step.
+        self.events = sorted(e for e in events if e[0] > 0)
         self._next_event = 0
         self._leaving: list[int] = []
         for group in self._overlap_free:
@@ -425,8 +446,9 @@ class Simulation:
     def step(self, actions: np.ndarray) -> StepResult:
         """Apply actions of :meth:`acting_agents` (in that order), advance, add/remove entities.
 
-        Entities scheduled to leave at step ``t`` are still in the observation of step ``t``
-        (their last) and are removed before the physics of step ``t + 1``.
+        Events drawn at step ``s`` happen after the physics and the reward of the step that makes
+        ``world.t == s``: entering entities are in the observation that step returns, leaving
+        ones are seen for the last time there and are removed before the next physics.
         """
         w, sc, rng = self.world, self.scenario, self.rng
         if self._leaving:
@@ -444,7 +466,7 @@ class Simulation:
         reward = float(sc.reward(w))
         self.team_return += reward
         entered: list[int] = []
-        t = w.t - 1  # index of the step just taken
+        t = w.t  # steps taken, the reference implementation's counter
         while self._next_event < len(self.events) and self.events[self._next_event][0] == t:
             _, _, l, kind = self.events[self._next_event]
             self._next_event += 1

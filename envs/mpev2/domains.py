@@ -13,10 +13,11 @@ dropout cap table (:func:`ff_count_caps`), as the reference code trains FlickerF
 1:2:4 for ``n = 1, 2, 3``; the other dropped type 1:4:6; Guard's targets 1:4; a type that is never
 dropped, or a count outside the table, weighs 1).
 
-Every added (or leaving) entity gets its own independent event step, uniform in
-``[0, t_max)`` during training and in ``[10, t_max - 10)`` at evaluation. The entity takes
-part from the step after its event: an added entity is first seen in the observation that the
-event step returns; a leaving one is seen last there.
+Every added (or leaving) entity gets its own independent event step ``s``, uniform in
+``[0, t_max)`` during training and in ``[10, t_max - 10)`` at evaluation. The event happens
+after ``s`` steps: an added entity is first seen in the observation that the ``s``-th step
+returns (and takes part from the next step on), a leaving one is seen last there; an event
+drawn at ``s = 0`` never happens (as in the reference implementation; ``mpev2.core``).
 
 ``N_train`` (:func:`n_train`) is the in-domain maximum per type, ``init.hi + intra.hi``
 (e.g. Spread: 4 agents, 4 targets). Training always happens in-domain; ``ood1`` adds agents,

@@ -10,7 +10,8 @@ their goal point, and the core's one-step velocity controller (``mpev2.core.velo
 steers them there.
 
 Reset: everything uniform in ``[-B, B]^2``. Mid-episode: agents and adversaries enter on the
-boundary square, targets and decoys uniformly in ``[-B, B]^2``.
+boundary square ``|x| = B or |y| = B`` itself (not at ``0.98 B`` as in the other envs: the
+reference implementation's rule), targets and decoys uniformly in ``[-B, B]^2``.
 
 Reward per step (paper A6): ``-sum_tar min_a d(a, tar) + sum_tar min_adv d(adv, tar)``.
 
@@ -35,6 +36,7 @@ class Adversary(Scenario):
         EntityType("decoy", movable=False),
     )
     scripted = ("adversary",)
+    entry_scale = 1.0
 
     def entry_positions(self, type_name: str, n: int, rng: np.random.Generator) -> np.ndarray:
         if type_name in ("target", "decoy"):

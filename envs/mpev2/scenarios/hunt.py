@@ -15,7 +15,7 @@ Adversaries, every step, each with ``p`` its position and ``v`` its velocity:
 Reset: agents with ``|x|, |y|`` in ``[0.25B, B]`` (random signs, i.e. the four corner regions);
 adversaries ``U(-0.25B, 0.25B)^2``; agents then adversaries, each position re-drawn (up to 100
 draws) until it overlaps no entity placed before it. Mid-episode entries of both types on the
-boundary square.
+square ``|x| = 0.98 B or |y| = 0.98 B``.
 
 Reward per step (paper A7): ``-(mean_adv min_a d(a, adv) + mean_a min_adv d(a, adv))``.
 

@@ -8,7 +8,7 @@ core's one-step velocity controller (``mpev2.core.velocity_control``) steers it 
 
 Reset: agents uniform in ``[-B, B]^2``; adversaries ``U(-0.2, 0.2)^2``; agents then adversaries,
 each position re-drawn (up to 100 draws) until it overlaps no entity placed before it.
-Mid-episode entries of both types on the boundary square.
+Mid-episode entries of both types on the square ``|x| = 0.98 B or |y| = 0.98 B``.
 
 Reward per step (paper A5): ``sum_a boundary_penalty(a) + sum_adv min_a d(a, adv)``.
 The boundary penalty keeps the paper's literal 2, ``max(-25, min(-5^(|x|-2), -5^(|y|-2)))``,

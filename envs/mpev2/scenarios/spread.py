@@ -5,8 +5,8 @@ Entity types: ``agent`` (learners, accel 1.5, no max speed, no collisions, radiu
 
 Reset: agents and targets uniform in ``[-B, B]^2``; the targets' positions are re-drawn (up to
 100 draws) until each overlaps no target placed before it, and so are the agents' among the
-agents. Mid-episode: agents enter on the boundary square, targets uniformly in the disk of
-radius 0.8 (the reference implementation's rule).
+agents. Mid-episode: agents enter on the square ``|x| = 0.98 B or |y| = 0.98 B``, targets
+uniformly in the disk of radius 0.8 (the reference implementation's rule).
 
 Reward per step (paper A3): ``-sum_tar min_a d(a, tar)``.
 

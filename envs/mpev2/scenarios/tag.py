@@ -8,7 +8,7 @@ one-step velocity controller (``mpev2.core.velocity_control``) steers it there.
 
 Reset: agents ``U(-0.25B, 0.25B)^2``; adversaries x ``U(-B, -0.6B)``, y ``U(0.6B, B)``; agents
 then adversaries, each position re-drawn (up to 100 draws) until it overlaps no entity placed
-before it. Mid-episode entries of both types on the boundary square.
+before it. Mid-episode entries of both types on the square ``|x| = 0.98 B or |y| = 0.98 B``.
 
 Reward per step (paper A2): ``sum_a [boundary_penalty(a) - 2 * #{adv : d(a, adv) < 0}]``,
 with ``boundary_penalty = max(-25, min(-5^(|x|-2), -5^(|y|-2)))`` outside ``[-B, B]^2``.
