@@ -122,19 +122,77 @@ def test_tag_adversaries_close_in_on_nearest_agent():
     assert np.all(gap() < start - 0.1)
 
 
-def test_guard_targets_change_goal_every_50_steps():
-    env = mpev2.parallel_env("guard", mpev2.Domain("fixed", {"agent": 1, "target": 2}))
-    env.reset(seed=1)
-    sc, w = env.scenario, env.sim.world
-    goals = [sc.goal[w.slots(1)].copy()]
-    for _ in range(199):
+def guard_goal_trace(domain, seed: int, *, events=None):
+    """Per step of a no-op Guard episode: (steps taken, target slots, their positions, the goals
+    the step's physics steers them to, spawn steps). ``events``: (step, type, +1) entries that
+    replace the drawn schedule."""
+    env = mpev2.parallel_env("guard", domain)
+    env.reset(seed=seed)
+    sc, sim = env.scenario, env.sim
+    if events is not None:
+        sim.events = sorted((s, i, l, k) for i, (s, l, k) in enumerate(events))
+    trace = []
+    original = sc.scripted_goals
+
+    def spy(world, rng):
+        goals = original(world, rng)
+        tar = world.slots(1)
+        trace.append((world.t, tar.copy(), world.pos[tar].copy(), goals[tar].copy(), world.spawn_step[tar].copy()))
+        return goals
+
+    sc.scripted_goals = spy
+    while env.agents:
         env.step(dict.fromkeys(env.agents, 0))
-        goals.append(sc.goal[w.slots(1)].copy())
-    # goals[t] is the goal after t steps; a new one is drawn at the start of steps 50, 100, 150.
-    changes = [t for t in range(1, 200) if not np.array_equal(goals[t], goals[t - 1])]
-    assert changes == [51, 101, 151]
-    for t in changes:  # new goal = position then + U(-0.75, 0.75)^2, inside the play area
-        assert np.all(np.abs(goals[t]) <= 2.0)
+    return trace
+
+
+GUARD_DRAWS = [1, 52, 103, 154]  # steps taken when the reference draws new goals
+
+
+def test_guard_goal_schedule_matches_the_reference():
+    # The reference (simple_guard.py): targets stand still at step 1 (goal = own position), new
+    # goals right after step 1 and then every 51 steps.
+    trace = guard_goal_trace(mpev2.Domain("fixed", {"agent": 1, "target": 3}), seed=1)
+    assert [t for t, *_ in trace] == list(range(200))
+    np.testing.assert_array_equal(trace[0][3], trace[0][2])  # step 1: goal = own position (at rest)
+    drawn = [t for t, _, _, goal, _ in trace[1:] if not np.array_equal(goal, trace[t - 1][3])]
+    assert drawn == GUARD_DRAWS
+    for t in drawn:
+        _, _, pos, goal, _ = trace[t]
+        assert ((np.abs(goal - pos) <= 0.75 + 1e-12) | np.isclose(np.abs(goal), 1.95)).all()
+        assert (np.abs(goal) <= 2.0 - 0.05 + 1e-12).all()
+        gaps = np.sqrt(((goal[:, None] - goal[None]) ** 2).sum(-1))[np.triu_indices(len(goal), 1)]
+        assert (gaps >= 0.2).all()
+
+
+def test_guard_goals_are_offsets_clipped_inside_the_bound_and_spaced():
+    from mpev2.scenarios.guard import Guard
+
+    sc, rng = Guard(), np.random.default_rng(0)
+    pos = np.array([[1.9, -1.99], [0.0, 0.0], [0.05, 0.0], [-1.96, 1.5]])
+    draws = np.stack([sc.new_goals(pos, rng) for _ in range(3000)])  # (draw, target, axis)
+    assert (np.abs(draws) <= 1.95 + 1e-12).all()
+    assert (draws[:, 0, 0] == 1.95).mean() > 0.4 and (draws[:, 0, 1] == -1.95).mean() > 0.4  # clipped
+    off = draws[:, 1] - pos[1]
+    assert (np.abs(off) <= 0.75).all() and off.min() < -0.74 and off.max() > 0.74  # U(-0.75, 0.75)^2
+    gaps = np.sqrt(((draws[:, :, None] - draws[:, None]) ** 2).sum(-1))
+    assert (gaps[:, ~np.eye(4, dtype=bool)] >= 0.2).all()
+
+
+def test_guard_entering_target_keeps_its_own_position_until_the_next_draw():
+    # Target 2 enters at step 30 (drawn for at 52), target 3 at 52, a draw step: the reference
+    # draws before it adds the entrant, so target 3 holds its own position until step 103.
+    trace = guard_goal_trace(
+        mpev2.Domain("fixed", {"agent": 1, "target": 2}, {"target": 2}), seed=3, events=[(30, 1, 1), (52, 1, 1)]
+    )
+    first_draw = {30: 52, 52: 103}
+    for t, _, pos, goal, spawn in trace:
+        for k in np.flatnonzero(spawn >= 0):
+            if t < first_draw[int(spawn[k])]:
+                np.testing.assert_array_equal(goal[k], pos[k])  # follows it: brakes, no pull back
+            else:
+                assert not np.array_equal(goal[k], pos[k])
+    assert [len(tar) for _, tar, *_ in trace][29:32] == [2, 3, 3] and len(trace[52][1]) == 4
 
 
 def test_guard_contact_is_penalised():
