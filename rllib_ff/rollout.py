@@ -33,6 +33,7 @@ import torch
 from ray.rllib.core.columns import Columns
 
 from rllib_ff.contract import TEAM_RETURN
+from rllib_ff.modules.absent_agents import ABSENT_AGENTS, absent_agents_rule, entry_state
 
 #: RLlib's "every agent" key of terminateds / truncateds.
 ALL_AGENTS = "__all__"
@@ -53,18 +54,27 @@ class Policy(Protocol):
 class RecurrentModulePolicy:
     """A stateful RLModule as a :class:`Policy`: one batched ``forward_inference`` per step over
     the present agents (observations ``[N, 1, ...]``), each agent's recurrent state kept by id and
-    started from ``get_initial_state()`` when it first appears."""
+    started, when it first appears at the episode's step ``t``, from ``get_initial_state()`` (at
+    ``t = 0``, or for a module without the ``absent_agents`` rule of
+    :mod:`rllib_ff.modules.absent_agents`) or from that rule's
+    :func:`~rllib_ff.modules.absent_agents.entry_state` ``(module, t)``, as on the training runners."""
 
     def __init__(self, module: Any) -> None:
         self.module = module
         self._init = {k: torch.as_tensor(v) for k, v in module.get_initial_state().items()}
         self._state: dict[Any, dict[str, torch.Tensor]] = {}
+        self._t = 0
+        self._entry = hasattr(module, "nets") and absent_agents_rule(module.model_config) != ABSENT_AGENTS[0]
 
     def start_episode(self) -> None:
         self._state = {}
+        self._t = 0
 
     def act(self, agent_ids: Sequence[Any], obs: Mapping[str, np.ndarray]) -> list[int]:
         init = self._init
+        if self._entry and self._t > 0 and any(a not in self._state for a in agent_ids):
+            init = {k: torch.as_tensor(v) for k, v in entry_state(self.module, self._t).items()}
+        self._t += 1
         batch = {
             Columns.OBS: {k: torch.from_numpy(np.asarray(v)).unsqueeze(1) for k, v in obs.items()},
             Columns.STATE_IN: {

@@ -1,4 +1,5 @@
-"""Connector pieces: FlickerFusion's entity dropout (env to module), a linear-time unbatching (module to env)."""
+"""Connector pieces: FlickerFusion's entity dropout and the entering agents' start state (env to module),
+a linear-time unbatching (module to env)."""
 
 from rllib_ff.connectors.entity_dropout import (
     MODES,
@@ -11,6 +12,7 @@ from rllib_ff.connectors.entity_dropout import (
     mpev2_count_caps,
     mpev2_intra_max,
 )
+from rllib_ff.connectors.entry_state import EntryState
 from rllib_ff.connectors.unbatch import UnbatchToIndividualItems
 
 __all__ = [
@@ -19,6 +21,7 @@ __all__ = [
     "DropoutLayout",
     "EntityDropout",
     "EntityDropoutTransform",
+    "EntryState",
     "UnbatchToIndividualItems",
     "drop_entities",
     "entity_dropout_obs_transform",

@@ -29,7 +29,9 @@ agent and mixer gradients together; ``"norm"`` per tensor; ``"value"`` elementwi
 
 Defaults are the reference code's (the paper's appendix agrees): RMSprop (alpha 0.99, eps 1e-5),
 lr 3e-4, gamma 0.99, grad-norm clip 10, target copy every 200 episodes, replay 5000 episodes,
-batch 32 episodes, 8 updates per sampled batch, reward standardization on, the time limit
+batch 32 episodes, 8 updates per sampled batch, reward standardization on, absent agents
+``absent_agents="masked"`` (:mod:`rllib_ff.modules.absent_agents`; ``"reference"``: the
+reference's QMIX-MLP rule, every agent slot from zero observations), the time limit
 terminal (``bootstrap_truncation=False``: an episode's last transition has no bootstrap term,
 whether it ended by termination or by truncation at the env's time limit; the reference's
 pymarl runner marks the time-limit step terminal, since MPEv2's envs report no
@@ -69,6 +71,7 @@ import numpy as np
 from ray._common.deprecation import DEPRECATED_VALUE
 from ray.rllib.algorithms.algorithm import Algorithm
 from ray.rllib.algorithms.algorithm_config import AlgorithmConfig, NotProvided
+from ray.rllib.connectors.common.add_states_from_episodes_to_batch import AddStatesFromEpisodesToBatch
 from ray.rllib.connectors.module_to_env.unbatch_to_individual_items import UnBatchToIndividualItems
 from ray.rllib.core import COMPONENT_ENV_RUNNER
 from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
@@ -89,11 +92,14 @@ from ray.rllib.utils.metrics import (
 )
 
 from rllib_ff.connectors.entity_dropout import MODES, TRAIN_DRAWS
+from rllib_ff.connectors.entry_state import EntryState
 from rllib_ff.connectors.unbatch import UnbatchToIndividualItems
 from rllib_ff.contract import EnvInfo, check_spaces, evaluation_env_config, inspect_env, make_env
 from rllib_ff.env_runner import FreshEpisodeEnvRunner, root_entropy, sync_reset_seeds
 from rllib_ff.flicker_fusion import MODEL_CONFIG_KEY, SETTINGS, FlickerFusionSpec
 from rllib_ff.modules import MixerModule, QMIXAgentModule
+from rllib_ff.modules.absent_agents import ABSENT_AGENTS
+from rllib_ff.modules.absent_agents import MODEL_CONFIG_KEY as ABSENT_AGENTS_KEY
 from rllib_ff.qmix.constants import (
     AGENT_MODULE,
     BACKBONES,
@@ -178,6 +184,7 @@ class QMIXConfig(AlgorithmConfig):
         self.num_updates_per_iteration = 8  # gradient updates per sampled batch (reference: training_iters)
         self.reward_standardization = True  # z-score the batch's rewards before the TD target
         self.bootstrap_truncation = False  # the time limit is terminal (the reference's TD target)
+        self.absent_agents = "masked"  # absent agent slots: "masked" or "reference" (modules/absent_agents.py)
         self.rmsprop_alpha = 0.99
         self.rmsprop_eps = 1e-5
         # Model.
@@ -223,6 +230,7 @@ class QMIXConfig(AlgorithmConfig):
         num_updates_per_iteration: int | None = NotProvided,
         reward_standardization: bool | None = NotProvided,
         bootstrap_truncation: bool | None = NotProvided,
+        absent_agents: str | None = NotProvided,
         num_episodes_per_sample: int | None = NotProvided,
         overlap_sampling: bool | None = NotProvided,
         rmsprop_alpha: float | None = NotProvided,
@@ -305,6 +313,10 @@ class QMIXConfig(AlgorithmConfig):
             # default pieces then batch (so replay holds exactly the dropped view).
             # The runner's env gives its domain's intra_max (the "without DA" evaluation rule's range).
             pipeline.prepend(spec.connector(env, seed=self.seed, type_names=self.env_info().type_names))
+        if self.absent_agents == "reference":
+            # An agent entering mid-episode starts from the state its slot's GRU reached on zero
+            # observations (rllib_ff.modules.absent_agents), not from RLlib's initial state.
+            pipeline.insert_after(AddStatesFromEpisodesToBatch, EntryState())
         return pipeline
 
     @override(AlgorithmConfig)
@@ -412,6 +424,13 @@ class QMIXConfig(AlgorithmConfig):
                 "allowed: [True, False]"
             )
         choice("mixer", MIXERS)
+        choice("absent_agents", ABSENT_AGENTS)
+        if self.absent_agents == "reference" and (self.backbone != "mlp" or self.refil_lambda is not None):
+            raise ValueError(
+                f"QMIXConfig.absent_agents='reference' is the reference's QMIX-MLP rule: it needs backbone='mlp' "
+                f"and no REFIL, got backbone={self.backbone!r}, refil_lambda={self.refil_lambda!r}; allowed with "
+                "attention: 'masked' (the reference's attention agent masks absent agents too)"
+            )
         choice("grad_clip_by", GRAD_CLIP_BY)
         choice("hypernet_activation", HYPERNET_ACTIVATIONS)
         for field in (
@@ -541,6 +560,7 @@ class QMIXConfig(AlgorithmConfig):
             "n_train": list(info.n_train),
             "mlp_rows": list(info.type_caps) if spec is None else list(spec.mlp_rows),
             MODEL_CONFIG_KEY: None if spec is None else spec.to_dict(),
+            ABSENT_AGENTS_KEY: self.absent_agents,
         }
 
     def mixer_model_config(self) -> dict[str, Any]:

@@ -18,6 +18,7 @@ common:
   num_updates_per_iteration: 8  # gradient updates per sampled batch of parallel episodes (reference: training_iters)
   reward_standardization: true  # z-score the batch's rewards before the TD target (reference: on)
   bootstrap_truncation: false  # the time limit is terminal: no bootstrap on the last step (reference: so)
+  absent_agents: masked  # absent agent slots contribute nothing ("reference": every slot from zero observations, MLP only)
   num_envs_per_env_runner: 8  # parallel envs (reference: batch_size_run)
   mixer: qmix  # monotonic hypernetwork mixer
   mixing_embed_dim: 32  # mixer embedding size

@@ -14,8 +14,11 @@ Loss: ``Q_tot(t) = mix(Q_a(tau_t, u_t) for active a, s_t)``;
 ``done_t`` is ``terminated_t`` or, unless ``bootstrap_truncation``, ``truncated_t`` (the time limit is
 terminal, as in the reference code; :func:`done_steps`)
 with ``u* = argmax Q_a(tau_{t+1})`` of the live network when ``double_q`` (else argmax of the
-target); squared TD error averaged over filled steps with at least one active agent. An agent
-appearing at t starts from a fresh GRU state; absent agents contribute nothing.
+target); squared TD error averaged over filled steps with at least one active agent. Absent
+agents follow ``absent_agents`` (:mod:`rllib_ff.modules.absent_agents`): ``"masked"`` (default) an
+agent appearing at t starts from a fresh GRU state and absent agents contribute nothing;
+``"reference"`` every agent slot is unrolled from step 0 on zero observations where absent and
+mixed at every step (:func:`every_slot`).
 
 REFIL (``refil_lambda`` set; :mod:`rllib_ff.qmix.refil`): the live Q-values of the full view and of
 the two imagined views come from one stacked packed unroll; the imagined ``Q_tot`` mixes every
@@ -215,6 +218,10 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
             for key in (refil.IN_GROUP, refil.AGENT_GROUP):
                 b[key] = b[key][:, :, :n_used]
         mixer = self.module[MIXER_MODULE]
+        # Steps with an agent that acts: the loss's steps under either absent-agent rule.
+        acting = b[C.ACTIVE].bool()[:, :-1].any(-1)
+        if self.config.absent_agents == "reference":
+            b = every_slot(b, self.config.env_info().n_agents)
         active = b[C.ACTIVE].bool()
         actions = b[C.ACTIONS].long()
         imagined = self._agent_q_imagined(b) if lam is not None else None
@@ -240,7 +247,7 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
             if self.config.reward_standardization:
                 reward = standardize_rewards(reward, b[C.FILLED].bool())
             targets = reward + self.config.gamma * not_done * next_tot
-        mask = (b[C.FILLED].bool() & active[:, :-1].any(-1)).float()
+        mask = (b[C.FILLED].bool() & acting).float()
         denom = mask.sum().clamp(min=1.0)
         td = (q_tot - targets) * mask
         td_loss = (td**2).sum() / denom
@@ -281,6 +288,22 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
         self.apply_gradients(grads)
         for key, value in stats.items():
             self.metrics.log_value((ALL_MODULES, key), value, window=1)
+
+
+def every_slot(b: dict[str, torch.Tensor], n_agents: int) -> dict[str, torch.Tensor]:
+    """The batch as the ``absent_agents="reference"`` rule reads it (:mod:`rllib_ff.modules.absent_agents`):
+    all ``n_agents`` slots (agent axis zero-padded), each present and active at every step, so every
+    slot is unrolled from step 0 on its observations, zero where its agent is absent, and mixed
+    at every step; an absent slot's action is the stored 0 (``no_action``)."""
+    out = dict(b)
+    for key in C.AGENT_AXIS:
+        v = b[key]
+        if v.ndim >= 3 and v.shape[2] < n_agents:
+            pad = v.new_zeros(*v.shape[:2], n_agents - v.shape[2], *v.shape[3:])
+            out[key] = torch.cat([v, pad], dim=2)
+    for key in (C.PRESENT, C.ACTIVE):
+        out[key] = torch.ones_like(out[key])
+    return out
 
 
 def done_steps(terminated: torch.Tensor, truncated: torch.Tensor, bootstrap_truncation: bool) -> torch.Tensor:
