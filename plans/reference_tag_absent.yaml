@@ -1,0 +1,12 @@
+# The absent-agent A/B on Tag (results/reference/README.md): as plans/reference_tag.yaml's FF-MLP,
+# with the reference's QMIX-MLP rule for absent agent slots (every slot unrolled from step 0 on zero
+# observations and mixed at every step; rllib_ff/modules/absent_agents.py). Compare with that plan's
+# ff_mlp runs of the same seeds.
+#   python scripts/benchmark.py plans/reference_tag_absent.yaml --out results
+name: reference_tag_absent  # names the output folder <out>/reference_tag_absent/
+envs: [tag]  # the cell where our FF-MLP was furthest from the paper
+methods: [ff_mlp]  # the A/B's method
+seeds: [1]  # the first seed of plans/reference_tag.yaml (more where time allows)
+budget: {total_env_steps: 1000000, test_interval: 50000, test_episodes: 10}  # the same as plans/reference_tag.yaml
+eval: {episodes: 30, seed: 50000}  # the same as plans/reference_tag.yaml
+overrides: {absent_agents: reference}  # the only difference: the reference's absent-agent rule
