@@ -248,7 +248,17 @@ def test_shipped_plans() -> None:
     assert all(evidence.budget(env).total_env_steps == 1_000_000 for env in evidence.envs)
     assert evidence.evaluation == bm.EvalSpec(30, 50000)
     evidence.check_configs()
-    assert sorted(PLANS.glob("*.yaml")) == sorted(PLANS / f"{n}.yaml" for n in ("small", "paper", "evidence"))
+    ref = bm.load_plan(PLANS / "reference_tag.yaml")
+    assert ref.envs == ("tag",) and ref.methods == ("qmix_mlp", "ff_mlp") and ref.seeds == (1, 2)
+    assert ref.budget("tag").total_env_steps == 1_000_000 and dict(ref.overrides) == {}
+    absent = bm.load_plan(PLANS / "reference_tag_absent.yaml")
+    # The A/B differs from reference_tag's ff_mlp runs in the absent-agent rule only.
+    assert dict(absent.overrides) == {"absent_agents": "reference"} and absent.methods == ("ff_mlp",)
+    assert (absent.budgets, absent.evaluation) == (ref.budgets, ref.evaluation) and set(absent.seeds) <= set(ref.seeds)
+    for plan in (ref, absent):
+        plan.check_configs()
+    shipped = ("small", "paper", "evidence", "reference_tag", "reference_tag_absent")
+    assert sorted(PLANS.glob("*.yaml")) == sorted(PLANS / f"{n}.yaml" for n in shipped)
     for path in sorted(PLANS.glob("*.yaml")):
         lines = path.read_text().splitlines()
         top = [ln.split(":")[0] for ln in lines if ln and not ln.startswith(("#", " "))]
