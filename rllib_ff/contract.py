@@ -8,7 +8,14 @@ is a ``gymnasium.spaces.Dict`` with (see ``mpev2.core`` for MPEv2's layout):
 - ``entity_type`` ``Box (E,)`` int: the type index of every row (constant over a run);
 - ``entity_mask`` ``Box (E,)``: 1 where the row holds a present entity;
 - ``last_action`` ``Box (A,)``: one-hot previous action, ``A`` = the ``Discrete(A)`` actions;
-- ``state`` ``Box (E, F)`` and ``state_mask`` ``Box (E,)``: global state for the mixer.
+- ``entity_last_action`` ``Box (E,)`` int: per row of ``entities``, the previous action index of
+  the agent in that row, -1 for rows of other types, padding, and an agent at its first step
+  (the attention backbone appends it one-hot to the row; the MLP never reads it);
+- ``state`` ``Box (E, F)`` and ``state_mask`` ``Box (E,)``: global state for the mixer; its agent
+  block holds the agents that observe the step, in agent-slot order (``possible_agents``), then
+  padding;
+- ``state_last_action`` ``Box (E,)`` int: ``entity_last_action`` for the rows of ``state`` (read by
+  the attention mixer only).
 
 Rewards and infos: every present agent receives the same team reward each step (the learner
 reads it from any agent), and every agent's info carries ``"team_return"`` (:data:`TEAM_RETURN`),
@@ -47,6 +54,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from mpev2 import Keys
+from mpev2.core import NO_LAST_ACTION
 from mpev2.pettingzoo_env import TEAM_RETURN
 from mpev2.rllib_env import ENV_ID
 
@@ -58,8 +66,10 @@ _REQUIRED_RANK = {
     Keys.ENTITY_TYPE: 1,
     Keys.ENTITY_MASK: 1,
     Keys.LAST_ACTION: 1,
+    Keys.ENTITY_LAST_ACTION: 1,
     Keys.STATE: 2,
     Keys.STATE_MASK: 1,
+    Keys.STATE_LAST_ACTION: 1,
 }
 
 
@@ -114,8 +124,10 @@ def check_spaces(obs_space: Any, action_space: Any, *, where: str = "env") -> No
     for key, shape in (
         (Keys.ENTITY_TYPE, (e,)),
         (Keys.ENTITY_MASK, (e,)),
+        (Keys.ENTITY_LAST_ACTION, (e,)),
         (Keys.STATE, (e, f)),
         (Keys.STATE_MASK, (e,)),
+        (Keys.STATE_LAST_ACTION, (e,)),
     ):
         if obs_space[key].shape != shape:
             raise ValueError(f"{where}: observation[{key!r}] must have shape {shape}, got {obs_space[key].shape}")
@@ -270,6 +282,7 @@ def check_n_train(n_train: Sequence[int], type_caps: Sequence[int], *, where: st
 
 __all__ = [
     "MPEV2_PREFIX",
+    "NO_LAST_ACTION",
     "TEAM_RETURN",
     "EnvInfo",
     "Keys",

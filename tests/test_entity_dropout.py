@@ -295,6 +295,20 @@ def test_obs_transform_leaves_other_keys():
     assert np.all(out["entity_mask"].reshape(2, 2, 7).sum(-1) == 4)
 
 
+def test_row_last_actions_move_with_their_rows():
+    """entity_last_action (the agents' previous actions per row) is packed with its rows, by the
+    transform and by the connector alike, and is -1 on the rows left empty; state_last_action is
+    never touched."""
+    ent, mask = make_obs([(7, 7), (5, 5)])
+    row_actions = np.where(mask != 0, (ent[..., 0].astype(np.int64) % 5), -1).astype(np.int8)  # from the row id
+    obs = {"entities": ent, "entity_mask": mask, "entity_last_action": row_actions, "state_last_action": row_actions[0]}
+    out = entity_dropout_obs_transform(CAPS, N_TRAIN)(obs, np.random.default_rng(0))
+    kept = out["entity_mask"] != 0
+    np.testing.assert_array_equal(out["entity_last_action"][kept], out["entities"][kept][:, 0].astype(np.int64) % 5)
+    assert (out["entity_last_action"][~kept] == -1).all() and (~kept).any()
+    assert out["state_last_action"] is obs["state_last_action"]
+
+
 def test_connector_on_mpev2_episode_holds_dropped_view():
     import mpev2
     from ray.rllib.env.multi_agent_episode import MultiAgentEpisode
@@ -319,8 +333,13 @@ def test_connector_on_mpev2_episode_holds_dropped_view():
         assert per_type[0] == min(present[a][0], n_train["agent"])
         assert per_type[1] == min(present[a][1], n_train["target"])
         np.testing.assert_array_equal(o["entities"][0], original[a]["entities"][0])  # itself kept
-        for key in ("state", "state_mask", "entity_type", "last_action"):
+        for key in ("state", "state_mask", "state_last_action", "entity_type", "last_action"):
             np.testing.assert_array_equal(o[key], original[a][key])
+        # Every kept row keeps its agent's last action: the rows are found by their features.
+        for row in np.flatnonzero(o["entity_mask"]):
+            (src,) = np.flatnonzero((original[a]["entities"] == o["entities"][row]).all(-1))[:1]
+            assert o["entity_last_action"][row] == original[a]["entity_last_action"][src]
+        assert (o["entity_last_action"][o["entity_mask"] == 0] == -1).all()
 
 
 def test_connector_drops_each_new_observation_once_with_entering_and_leaving_agents():

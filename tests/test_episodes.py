@@ -80,15 +80,19 @@ class AlignEnv(MultiAgentEnv):
             k = int(aid.split("_")[1])
             ents = np.stack([np.array([k, self.t, e], np.float32) for e in range(E)])
             last = np.zeros(A, np.float32)
+            row_last = np.full(E, -1, np.int8)  # only the own row (0) holds an agent
             if aid in self.last_action:
                 last[self.last_action[aid]] = 1.0
+                row_last[0] = self.last_action[aid]
             out[aid] = {
                 Keys.ENTITIES: ents,
                 Keys.ENTITY_TYPE: ENTITY_TYPE.copy(),
                 Keys.ENTITY_MASK: np.array([1, 1, 0], np.int8),
                 Keys.LAST_ACTION: last,
+                Keys.ENTITY_LAST_ACTION: row_last,
                 Keys.STATE: state,
                 Keys.STATE_MASK: state_mask,
+                Keys.STATE_LAST_ACTION: np.array([self.t % A, -1, -1], np.int8),  # a marker of t
             }
         return out
 
@@ -202,8 +206,16 @@ def closed_form(cfg: dict, t_len: int, truncated: bool) -> dict[str, np.ndarray]
     actions[~active[:t_len]] = 0
     terminated = np.zeros(t_len, bool)
     terminated[-1] = not truncated
+    # The own row's last action: the action of the step before, where the agent acted in it.
+    row_last = np.full((t_len + 1, N, E), -1, np.int8)
+    acted = present[1:] & active[:-1]
+    row_last[1:, :, 0] = np.where(acted, actions, -1)
+    state_last = np.full((t_len + 1, E), -1, np.int8)
+    state_last[:, 0] = np.arange(t_len + 1) % A
     return {
         EpisodeCols.PRESENT: present,
+        EpisodeCols.OBS_ENTITY_LAST_ACTION: row_last,
+        EpisodeCols.STATE_LAST_ACTION: state_last,
         EpisodeCols.ACTIVE: active,
         EpisodeCols.OBS_ENTITIES: ents,
         EpisodeCols.OBS_ENTITY_MASK: np.where(present[..., None], np.array([1, 1, 0], np.int8), 0).astype(np.int8),
@@ -223,8 +235,10 @@ def check_dtypes_and_shapes(arr: dict[str, np.ndarray], t_len: int, n: int, e: i
         EpisodeCols.OBS_ENTITIES: ((t_len + 1, n, e, f), np.float32),
         EpisodeCols.OBS_ENTITY_MASK: ((t_len + 1, n, e), np.int8),
         EpisodeCols.OBS_LAST_ACTION: ((t_len + 1, n, A), np.float32),
+        EpisodeCols.OBS_ENTITY_LAST_ACTION: ((t_len + 1, n, e), np.int8),
         EpisodeCols.STATE: ((t_len + 1, e, f), np.float32),
         EpisodeCols.STATE_MASK: ((t_len + 1, e), np.int8),
+        EpisodeCols.STATE_LAST_ACTION: ((t_len + 1, e), np.int8),
         EpisodeCols.PRESENT: ((t_len + 1, n), np.bool_),
         EpisodeCols.ACTIVE: ((t_len + 1, n), np.bool_),
         EpisodeCols.ACTIONS: ((t_len, n), np.int64),
@@ -400,6 +414,24 @@ def test_mpev2_spread_ood1_invariants(mpev2_episodes):
         onehot = np.eye(A, dtype=np.float32)[arr[EpisodeCols.ACTIONS]]
         np.testing.assert_array_equal(arr[EpisodeCols.OBS_LAST_ACTION][1:][act], onehot[act])
         assert not arr[EpisodeCols.ACTIONS][~act].any()
+        # Every row's last action: the own row's is last_action's index (-1 before the first
+        # action); the state's agent rows hold the present agents' (slot order, no one leaves), and
+        # every agent's view holds them on its agent rows (own first) and -1 on every other row.
+        row_last = arr[EpisodeCols.OBS_ENTITY_LAST_ACTION]
+        own_last = np.where(arr[EpisodeCols.OBS_LAST_ACTION].any(-1), arr[EpisodeCols.OBS_LAST_ACTION].argmax(-1), -1)
+        np.testing.assert_array_equal(row_last[..., 0][present], own_last[present])
+        assert (row_last[~present] == -1).all()
+        cap_a = int((arr[EpisodeCols.ENTITY_TYPE] == 0).sum())
+        state_last = arr[EpisodeCols.STATE_LAST_ACTION]
+        assert (state_last[:, cap_a:] == -1).all() and (row_last[..., cap_a:] == -1).all()
+        for t in range(t_len + 1):
+            slots = np.flatnonzero(present[t])
+            np.testing.assert_array_equal(state_last[t, : len(slots)], own_last[t, slots])
+            assert (state_last[t, len(slots) : cap_a] == -1).all()
+            for k in slots:
+                others = [j for j in slots if j != k]
+                np.testing.assert_array_equal(row_last[t, k, : len(slots)], own_last[t, [k, *others]])
+        assert (state_last[1:, : present.sum(1).min()] >= 0).any()
         np.testing.assert_array_equal(
             arr[EpisodeCols.ENTITY_TYPE], episode.agent_episodes[ids[0]].get_observations(0)[Keys.ENTITY_TYPE]
         )
@@ -425,8 +457,10 @@ def fake_episode(t_len: int, marker: float, n: int = 2) -> dict[str, np.ndarray]
         EpisodeCols.OBS_ENTITIES: np.full((t_len + 1, n, E, F), marker, np.float32),
         EpisodeCols.OBS_ENTITY_MASK: np.ones((t_len + 1, n, E), np.int8),
         EpisodeCols.OBS_LAST_ACTION: np.ones((t_len + 1, n, A), np.float32),
+        EpisodeCols.OBS_ENTITY_LAST_ACTION: np.full((t_len + 1, n, E), 2, np.int8),
         EpisodeCols.STATE: np.full((t_len + 1, E, F), marker, np.float32),
         EpisodeCols.STATE_MASK: np.ones((t_len + 1, E), np.int8),
+        EpisodeCols.STATE_LAST_ACTION: np.full((t_len + 1, E), 2, np.int8),
         EpisodeCols.PRESENT: np.ones((t_len + 1, n), bool),
         EpisodeCols.ACTIVE: np.ones((t_len + 1, n), bool),
         EpisodeCols.ACTIONS: np.full((t_len, n), 3, np.int64),

@@ -80,7 +80,9 @@ def make_episode(
 
     Simultaneous moves: an agent is active at ``t < T`` iff it is present at ``t`` and ``t+1``
     (its last observation before leaving is terminal); at ``T`` iff present and not terminated.
-    Observation entries are random where present, zero elsewhere.
+    Observation entries are random where present, zero elsewhere; the rows' last actions
+    (``obs_entity_last_action``, ``state_last_action``) are random in ``[-1, A)``, drawn after
+    everything else (so the other arrays are those of the same seed without them).
     """
     rng = np.random.default_rng(seed)
     n, e, f, a = dims["N"], dims["E"], dims["F"], dims["A"]
@@ -102,7 +104,7 @@ def make_episode(
     term[-1] = terminated
     trunc = np.zeros(t_len, bool)
     trunc[-1] = not terminated  # ended by the time limit
-    return {
+    ep = {
         C.OBS_ENTITIES: obs_ent,
         C.OBS_ENTITY_MASK: entity_mask,
         C.OBS_LAST_ACTION: last,
@@ -117,6 +119,9 @@ def make_episode(
         C.FILLED: np.ones(t_len, bool),
         C.ENTITY_TYPE: dims["entity_type"].copy(),
     }
+    ep[C.OBS_ENTITY_LAST_ACTION] = (rng.integers(-1, a, (t1, n, e)) * pmask).astype(np.int8)
+    ep[C.STATE_LAST_ACTION] = rng.integers(-1, a, (t1, e)).astype(np.int8)
+    return ep
 
 
 def presence(dims: dict[str, Any], t_len: int, spans: dict[int, tuple[int, int]]) -> np.ndarray:
@@ -565,6 +570,7 @@ def obs_of(b: dict[str, torch.Tensor], slot: int, t0: int) -> dict[str, torch.Te
         Keys.ENTITIES: ent,
         Keys.ENTITY_MASK: b[C.OBS_ENTITY_MASK][:, t0:, slot],
         Keys.LAST_ACTION: b[C.OBS_LAST_ACTION][:, t0:, slot],
+        Keys.ENTITY_LAST_ACTION: b[C.OBS_ENTITY_LAST_ACTION][:, t0:, slot],
         Keys.ENTITY_TYPE: b[C.ENTITY_TYPE][:, None].expand(bsz, t, -1),
     }
 

@@ -22,8 +22,15 @@ Each agent observes a dict with ``E = sum(cap)`` entity rows and ``F = L + 4`` f
 - ``entity_mask`` ``(E,)`` int8: 1 where the row holds a present entity.
 - ``last_action`` ``(5,)`` float32: one-hot of the agent's previous action (zeros at its
   first step).
+- ``entity_last_action`` ``(E,)`` int8: per row of ``entities``, the previous action index of the
+  agent in that row (the own row's equals ``last_action``); -1 for rows of other types, padding
+  rows, and an agent at its first step. Attention networks append it (one-hot) to the agents'
+  rows, so an agent sees its teammates' last actions (as the FlickerFusion reference code's
+  ``entity_last_action``).
 - ``state`` ``(E, F)`` float32 and ``state_mask`` ``(E,)`` int8: the global state for a mixer,
-  the same rows in world order (no agent first); never dropped out, never for agent networks.
+  the same rows in world order (no agent first; per type block the present entities in slot
+  order, then padding); never dropped out, never for agent networks.
+- ``state_last_action`` ``(E,)`` int8: ``entity_last_action`` for the rows of ``state``.
 
 Physics
 -------
@@ -94,9 +101,16 @@ class Keys:
     ENTITY_TYPE = "entity_type"
     ENTITY_MASK = "entity_mask"
     LAST_ACTION = "last_action"
+    ENTITY_LAST_ACTION = "entity_last_action"
     STATE = "state"
     STATE_MASK = "state_mask"
-    ALL = (ENTITIES, ENTITY_TYPE, ENTITY_MASK, LAST_ACTION, STATE, STATE_MASK)
+    STATE_LAST_ACTION = "state_last_action"
+    ALL = (ENTITIES, ENTITY_TYPE, ENTITY_MASK, LAST_ACTION, ENTITY_LAST_ACTION, STATE, STATE_MASK, STATE_LAST_ACTION)
+
+
+#: ``entity_last_action`` / ``state_last_action`` of a row without one (not an agent, padding, or
+#: an agent at its first step).
+NO_LAST_ACTION = -1
 
 
 #: At evaluation, mid-episode entries happen at steps uniform in ``[10, t_max - 10)``.
@@ -341,6 +355,16 @@ class World:
         f = self.features()
         return f[self._agent_gather], self._agent_mask.copy(), f[self._state_gather], self._state_mask.copy()
 
+    def observe_rows(self, per_slot: np.ndarray, fill: int) -> tuple[np.ndarray, np.ndarray]:
+        """A per-slot value in the rows of :meth:`observe`: ``(agents' views (n, E), state rows (E,))``.
+
+        ``per_slot`` holds the values of the first ``len(per_slot)`` slots; every other row (other
+        slots, padding) gets ``fill``. Fresh arrays each call.
+        """
+        table = np.full(self.n_slots + 1, fill, dtype=per_slot.dtype)
+        table[: len(per_slot)] = per_slot
+        return table[self._agent_gather], table[self._state_gather]
+
 
 def velocity_control(offset: np.ndarray, vel: np.ndarray) -> np.ndarray:
     """The scripted entities' force ``(n, 2)`` from the offset to their goal and their velocity.
@@ -390,6 +414,12 @@ class Simulation:
         self._overlap_free = [[names.index(t) for t in group] for group in scenario.overlap_free]
         self.team_return = 0.0
         self.last_action = np.zeros((int(self.world.caps[0]), N_ACTIONS), dtype=np.float32)
+
+    def last_action_index(self) -> np.ndarray:
+        """int8 ``(cap_agents,)``: every agent slot's previous action, :data:`NO_LAST_ACTION` before
+        its first action (the index form of :attr:`last_action`)."""
+        acted = self.last_action.any(axis=1)
+        return np.where(acted, self.last_action.argmax(axis=1), NO_LAST_ACTION).astype(np.int8)
 
     # ------------------------------------------------------------------ episode
     def reset(self, rng: np.random.Generator) -> None:

@@ -37,7 +37,7 @@ import gymnasium as gym
 import numpy as np
 from pettingzoo import ParallelEnv
 
-from mpev2.core import N_ACTIONS, Keys, Simulation
+from mpev2.core import N_ACTIONS, NO_LAST_ACTION, Keys, Simulation
 from mpev2.domains import (
     DOMAINS,
     ENTITY_TYPES,
@@ -192,6 +192,7 @@ class MPEv2ParallelEnv(ParallelEnv):
     def _observe(self) -> tuple[dict[str, dict], dict]:
         w, sim = self.sim.world, self.sim
         ents, mask, state, smask = w.observe()
+        ent_last, state_last = w.observe_rows(sim.last_action_index(), NO_LAST_ACTION)
         slots = w.slots(0)
         last = sim.last_action[slots - w.offsets[0]]
         ids = [self.possible_agents[s] for s in slots]
@@ -204,8 +205,10 @@ class MPEv2ParallelEnv(ParallelEnv):
                 Keys.ENTITY_TYPE: et,
                 Keys.ENTITY_MASK: mask[i],
                 Keys.LAST_ACTION: last[i],
+                Keys.ENTITY_LAST_ACTION: ent_last[i],
                 Keys.STATE: state,
                 Keys.STATE_MASK: smask,
+                Keys.STATE_LAST_ACTION: state_last,
             }
             for i, aid in enumerate(ids)
         }

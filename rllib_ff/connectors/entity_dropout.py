@@ -48,8 +48,15 @@ adds during an episode (default 0; :func:`mpev2_intra_max`).
 Output: per type block the kept rows are packed, in their original order, into the first rows of
 the block, the rest of the block is zero, and ``entity_mask`` is 1 exactly on the kept rows. The
 FlickerFusion MLP (reading the first ``n_train[l]`` rows of every block) thus sees exactly the
-kept entities; attention masks the dropped ones out. Nothing else (``entity_type``,
-``last_action``, ``state``, ``state_mask``) is changed, and nothing has parameters.
+kept entities; attention masks the dropped ones out. ``entity_last_action`` (the agents' previous
+actions per row) moves with its rows and is -1 on the rows left empty; the MLP never reads it.
+Nothing else (``entity_type``, ``last_action``, ``state``, ``state_mask``, ``state_last_action``) is
+changed, and nothing has parameters.
+
+Not copied from the reference code: its attention dropout with ``dropout_type: random``
+(``components/transforms.py``, ``getEntityDropoutAtten``) skips ``if enidx == aidx`` for every
+entity type, so agent ``i`` can never drop the entity of index ``i`` of any type (not only itself);
+here only the agent's own row is exempt.
 
 Per-episode state
 -----------------
@@ -73,6 +80,7 @@ from typing import Any
 
 import numpy as np
 from mpev2 import Keys
+from mpev2.core import NO_LAST_ACTION
 from ray.rllib.connectors.connector_v2 import ConnectorV2
 from ray.rllib.env.single_agent_episode import SingleAgentEpisode
 from ray.rllib.utils.annotations import override
@@ -239,12 +247,20 @@ class DropoutLayout:
 
 
 def _apply(
-    entities: np.ndarray, entity_mask: np.ndarray, layout: DropoutLayout, k: np.ndarray, rng: np.random.Generator
-) -> tuple[np.ndarray, np.ndarray]:
-    """Drop exactly ``k[b, l]`` uniformly chosen droppable rows of every row and block, then pack."""
+    entities: np.ndarray,
+    entity_mask: np.ndarray,
+    layout: DropoutLayout,
+    k: np.ndarray,
+    rng: np.random.Generator,
+    row_actions: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Drop exactly ``k[b, l]`` uniformly chosen droppable rows of every row and block, then pack;
+    ``row_actions [B, E]`` (``entity_last_action``, optional) is packed like the rows (``-1`` on
+    the emptied ones), else None is returned for it."""
     n_rows = entities.shape[0]
     if n_rows == 0:
-        return np.zeros_like(entities), np.zeros_like(entity_mask)
+        empty = None if row_actions is None else np.full_like(row_actions, NO_LAST_ACTION)
+        return np.zeros_like(entities), np.zeros_like(entity_mask), empty
     present = entity_mask != 0  # [B, E]
     droppable = present & layout.not_self
     batch_rows = np.arange(n_rows)[:, None]  # fancy indexing: cheaper than take/put_along_axis here
@@ -261,7 +277,11 @@ def _apply(
     filled = layout.pos_in_block < n_keep[:, layout.block]  # [B, E]
     packed = entities[batch_rows, src]  # a copy: the inputs stay untouched
     packed[~filled] = 0
-    return packed, filled.astype(entity_mask.dtype)
+    packed_actions = None
+    if row_actions is not None:
+        packed_actions = row_actions[batch_rows, src]
+        packed_actions[~filled] = NO_LAST_ACTION
+    return packed, filled.astype(entity_mask.dtype), packed_actions
 
 
 def drop_entities(
@@ -306,7 +326,7 @@ def drop_entities(
         )
     n_present = layout.present_counts(entity_mask)
     draws = layout.draw_episodes(n_present, rng)
-    return _apply(entities, entity_mask, layout, layout.counts(n_present, draws, explore=explore, rng=rng), rng)
+    return _apply(entities, entity_mask, layout, layout.counts(n_present, draws, explore=explore, rng=rng), rng)[:2]
 
 
 class EntityDropoutTransform:
@@ -329,8 +349,12 @@ class EntityDropoutTransform:
             self._draws = self.layout.draw_episodes(n_present.max(axis=0, initial=0)[None], rng)[0]
         draws = np.broadcast_to(self._draws, (len(mask), *self._draws.shape))
         k = self.layout.counts(n_present, draws, explore=self.explore, rng=rng)
-        ent, mask = _apply(ent, mask, self.layout, k, rng)
-        return {**obs, Keys.ENTITIES: ent, Keys.ENTITY_MASK: mask}
+        actions = obs.get(Keys.ENTITY_LAST_ACTION)
+        ent, mask, actions = _apply(ent, mask, self.layout, k, rng, None if actions is None else np.asarray(actions))
+        out = {**obs, Keys.ENTITIES: ent, Keys.ENTITY_MASK: mask}
+        if actions is not None:
+            out[Keys.ENTITY_LAST_ACTION] = actions
+        return out
 
 
 def entity_dropout_obs_transform(
@@ -444,6 +468,8 @@ class EntityDropout(ConnectorV2):
         if rows:
             ent = np.stack([r[3][Keys.ENTITIES] for r in rows])
             mask = np.stack([r[3][Keys.ENTITY_MASK] for r in rows])
+            with_actions = all(Keys.ENTITY_LAST_ACTION in r[3] for r in rows)
+            actions = np.stack([r[3][Keys.ENTITY_LAST_ACTION] for r in rows]) if with_actions else None
             n_present = layout.present_counts(mask)
             of_record = np.array([r[0] for r in rows])
             # An episode's draws are made at its first call with observations (RLlib passes a new
@@ -458,9 +484,11 @@ class EntityDropout(ConnectorV2):
                     records[i].draws = d
             draws = np.stack([records[i].draws for i in of_record])
             k = layout.counts(n_present, draws, explore=explore, rng=self._rng)
-            ent, mask = _apply(ent, mask, layout, k, self._rng)
+            ent, mask, actions = _apply(ent, mask, layout, k, self._rng, actions)
             for i, (ri, agent_id, sa, obs) in enumerate(rows):
                 new = {**obs, Keys.ENTITIES: ent[i], Keys.ENTITY_MASK: mask[i]}
+                if actions is not None:
+                    new[Keys.ENTITY_LAST_ACTION] = actions[i]
                 sa.set_observations(new_data=new, at_indices=-1)
                 # The episode holds ``new`` from now on, so no other object can have its id meanwhile.
                 records[ri].written[agent_id] = id(new)

@@ -52,10 +52,11 @@ columns    meaning
 =========  =====================================================
 
 ``entity_type = [0, 0, 1]``, ``entity_mask`` all ones, ``last_action`` the one-hot previous
-action (zeros at the first step), ``state`` / ``state_mask`` the same rows in world order
-(agent 0 first). ``n_train`` is every block's full size. Every agent gets the team reward each
-step, and its info ``{"team_return": <team return so far>}`` (what ``rllib_ff``'s evaluation
-reads). The game is deterministic; ``reset(seed=...)`` is accepted for the API only.
+action (zeros at the first step), ``entity_last_action`` every agent row's previous action index
+(-1 at the first step and on the ``state`` row), ``state`` / ``state_mask`` / ``state_last_action``
+the same rows in world order (agent 0 first). ``n_train`` is every block's full size. Every
+agent gets the team reward each step, and its info ``{"team_return": <team return so far>}``
+(what ``rllib_ff``'s evaluation reads). The game is deterministic; ``reset(seed=...)`` is accepted for the API only.
 """
 
 from __future__ import annotations
@@ -118,6 +119,9 @@ class TwoStepGame(MultiAgentEnv):
         world = self._world_rows()
         ones = np.ones(_N_ROWS, np.int8)
         types = np.array([0] * len(AGENTS) + [1], np.int8)
+        row_last = np.full(_N_ROWS, -1, np.int8)  # world order; -1: no previous action / not an agent
+        if last_actions is not None:
+            row_last[: len(AGENTS)] = [int(last_actions[aid]) for aid in AGENTS]
         obs = {}
         for k, aid in enumerate(AGENTS):
             order = [k, *(j for j in range(len(AGENTS)) if j != k), _N_ROWS - 1]  # own row first
@@ -129,8 +133,10 @@ class TwoStepGame(MultiAgentEnv):
                 Keys.ENTITY_TYPE: types.copy(),
                 Keys.ENTITY_MASK: ones.copy(),
                 Keys.LAST_ACTION: last,
+                Keys.ENTITY_LAST_ACTION: row_last[order],
                 Keys.STATE: world.copy(),
                 Keys.STATE_MASK: ones.copy(),
+                Keys.STATE_LAST_ACTION: row_last.copy(),
             }
         return obs
 

@@ -12,26 +12,29 @@ With ``T`` env steps (``len(episode)``), ``N = len(agent_ids)`` agent slots (``a
 slot ``k``; for MPEv2 ``"agent_k"`` <-> slot ``k``), ``E`` entity rows, ``F`` features and ``A``
 actions, the keys (:class:`EpisodeCols`) are:
 
-=====================  ==================  =======  ==================================================
-key                    shape               dtype    meaning
-=====================  ==================  =======  ==================================================
-``obs_entities``       ``[T+1, N, E, F]``  float32  agent ``k``'s ``entities`` observation at env t
-``obs_entity_mask``    ``[T+1, N, E]``     int8     agent ``k``'s ``entity_mask`` at env t
-``obs_last_action``    ``[T+1, N, A]``     float32  agent ``k``'s ``last_action`` at env t
-``state``              ``[T+1, E, F]``     float32  global state at env t (from any present agent)
-``state_mask``         ``[T+1, E]``        int8     global state mask at env t
-``present``            ``[T+1, N]``        bool     agent ``k`` has an observation at env t
-``active``             ``[T+1, N]``        bool     present and acts at t (not its terminal obs);
-                                                    at ``t=T``: present and truncated (not terminated)
-``actions``            ``[T, N]``          int64    action agent ``k`` took at env t (0 if none)
-``reward``             ``[T]``             float32  team reward of env step ``t -> t+1``
-``terminated``         ``[T]``             bool     True only at ``T-1`` and only if the episode
-                                                    ended by termination (not truncation)
-``truncated``          ``[T]``             bool     True only at ``T-1`` and only if the episode
-                                                    ended by truncation (the env's time limit)
-``filled``             ``[T]``             bool     all True (the replay pads with False)
-``entity_type``        ``[E]``             int8     type index per entity row (constant)
-=====================  ==================  =======  ==================================================
+==========================  ==================  =======  ==================================================
+key                         shape               dtype    meaning
+==========================  ==================  =======  ==================================================
+``obs_entities``            ``[T+1, N, E, F]``  float32  agent ``k``'s ``entities`` observation at env t
+``obs_entity_mask``         ``[T+1, N, E]``     int8     agent ``k``'s ``entity_mask`` at env t
+``obs_last_action``         ``[T+1, N, A]``     float32  agent ``k``'s ``last_action`` at env t
+``obs_entity_last_action``  ``[T+1, N, E]``     int8     agent ``k``'s ``entity_last_action`` at env t
+                                                         (-1 where the agent has no observation)
+``state``                   ``[T+1, E, F]``     float32  global state at env t (from any present agent)
+``state_mask``              ``[T+1, E]``        int8     global state mask at env t
+``state_last_action``       ``[T+1, E]``        int8     global ``state_last_action`` at env t
+``present``                 ``[T+1, N]``        bool     agent ``k`` has an observation at env t
+``active``                  ``[T+1, N]``        bool     present and acts at t (not its terminal obs);
+                                                         at ``t=T``: present and truncated (not terminated)
+``actions``                 ``[T, N]``          int64    action agent ``k`` took at env t (0 if none)
+``reward``                  ``[T]``             float32  team reward of env step ``t -> t+1``
+``terminated``              ``[T]``             bool     True only at ``T-1`` and only if the episode
+                                                         ended by termination (not truncation)
+``truncated``               ``[T]``             bool     True only at ``T-1`` and only if the episode
+                                                         ended by truncation (the env's time limit)
+``filled``                  ``[T]``             bool     all True (the replay pads with False)
+``entity_type``             ``[E]``             int8     type index per entity row (constant)
+==========================  ==================  =======  ==================================================
 
 ``t = 0`` is the reset observation, ``t = T`` the final one. Observation entries are zero where
 the agent has no observation at ``t``.
@@ -70,7 +73,7 @@ from typing import Any
 import numpy as np
 from ray.rllib.env.multi_agent_episode import MultiAgentEpisode
 
-from rllib_ff.contract import Keys
+from rllib_ff.contract import NO_LAST_ACTION, Keys
 
 
 class EpisodeCols:
@@ -79,8 +82,10 @@ class EpisodeCols:
     OBS_ENTITIES = "obs_entities"
     OBS_ENTITY_MASK = "obs_entity_mask"
     OBS_LAST_ACTION = "obs_last_action"
+    OBS_ENTITY_LAST_ACTION = "obs_entity_last_action"
     STATE = "state"
     STATE_MASK = "state_mask"
+    STATE_LAST_ACTION = "state_last_action"
     PRESENT = "present"
     ACTIVE = "active"
     ACTIONS = "actions"
@@ -91,13 +96,23 @@ class EpisodeCols:
     ENTITY_TYPE = "entity_type"
 
     #: Keys with a leading ``T+1`` (observation-time) axis.
-    OBS_TIME = (OBS_ENTITIES, OBS_ENTITY_MASK, OBS_LAST_ACTION, STATE, STATE_MASK, PRESENT, ACTIVE)
+    OBS_TIME = (
+        OBS_ENTITIES,
+        OBS_ENTITY_MASK,
+        OBS_LAST_ACTION,
+        OBS_ENTITY_LAST_ACTION,
+        STATE,
+        STATE_MASK,
+        STATE_LAST_ACTION,
+        PRESENT,
+        ACTIVE,
+    )
     #: Keys with a leading ``T`` (transition-time) axis.
     STEP_TIME = (ACTIONS, REWARD, TERMINATED, TRUNCATED, FILLED)
     #: Keys without a time axis.
     STATIC = (ENTITY_TYPE,)
     #: Keys with an agent-slot axis (axis 1 of an episode, axis 2 of a replay batch).
-    AGENT_AXIS = (OBS_ENTITIES, OBS_ENTITY_MASK, OBS_LAST_ACTION, PRESENT, ACTIVE, ACTIONS)
+    AGENT_AXIS = (OBS_ENTITIES, OBS_ENTITY_MASK, OBS_LAST_ACTION, OBS_ENTITY_LAST_ACTION, PRESENT, ACTIVE, ACTIONS)
     ALL = OBS_TIME + STEP_TIME + STATIC
 
 
@@ -119,7 +134,16 @@ def _as_dict_of_arrays(obs: Any) -> Mapping[str, np.ndarray]:
         return obs
     return {
         key: np.stack([o[key] for o in obs])
-        for key in (Keys.ENTITIES, Keys.ENTITY_MASK, Keys.LAST_ACTION, Keys.STATE, Keys.STATE_MASK, Keys.ENTITY_TYPE)
+        for key in (
+            Keys.ENTITIES,
+            Keys.ENTITY_MASK,
+            Keys.LAST_ACTION,
+            Keys.ENTITY_LAST_ACTION,
+            Keys.STATE,
+            Keys.STATE_MASK,
+            Keys.STATE_LAST_ACTION,
+            Keys.ENTITY_TYPE,
+        )
     }
 
 
@@ -168,8 +192,10 @@ def episode_to_arrays(episode: MultiAgentEpisode, *, agent_ids: Sequence[str]) -
     obs_ent = np.zeros((t_len + 1, n, e, f), np.float32)
     obs_mask = np.zeros((t_len + 1, n, e), np.int8)
     obs_last = np.zeros((t_len + 1, n, a_dim), np.float32)
+    obs_row_last = np.full((t_len + 1, n, e), NO_LAST_ACTION, np.int8)
     state = np.zeros((t_len + 1, e, f), np.float32)
     state_mask = np.zeros((t_len + 1, e), np.int8)
+    state_last = np.full((t_len + 1, e), NO_LAST_ACTION, np.int8)
     have_state = np.zeros(t_len + 1, bool)
     present = np.zeros((t_len + 1, n), bool)
     active = np.zeros((t_len + 1, n), bool)
@@ -185,11 +211,13 @@ def episode_to_arrays(episode: MultiAgentEpisode, *, agent_ids: Sequence[str]) -
         obs_ent[t_obs, k] = obs[Keys.ENTITIES][j_obs]
         obs_mask[t_obs, k] = obs[Keys.ENTITY_MASK][j_obs]
         obs_last[t_obs, k] = obs[Keys.LAST_ACTION][j_obs]
+        obs_row_last[t_obs, k] = obs[Keys.ENTITY_LAST_ACTION][j_obs]
         need = pres & ~have_state
         if need.any():
             t_need = np.flatnonzero(need)
             state[t_need] = obs[Keys.STATE][steps[t_need]]
             state_mask[t_need] = obs[Keys.STATE_MASK][steps[t_need]]
+            state_last[t_need] = obs[Keys.STATE_LAST_ACTION][steps[t_need]]
             have_state |= need
 
         n_acts = len(sa)
@@ -221,8 +249,10 @@ def episode_to_arrays(episode: MultiAgentEpisode, *, agent_ids: Sequence[str]) -
         EpisodeCols.OBS_ENTITIES: obs_ent,
         EpisodeCols.OBS_ENTITY_MASK: obs_mask,
         EpisodeCols.OBS_LAST_ACTION: obs_last,
+        EpisodeCols.OBS_ENTITY_LAST_ACTION: obs_row_last,
         EpisodeCols.STATE: state,
         EpisodeCols.STATE_MASK: state_mask,
+        EpisodeCols.STATE_LAST_ACTION: state_last,
         EpisodeCols.PRESENT: present,
         EpisodeCols.ACTIVE: active,
         EpisodeCols.ACTIONS: actions,
