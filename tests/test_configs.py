@@ -167,6 +167,26 @@ def test_method_sections_hold_the_reference_table(env: str) -> None:
     assert defaults_section("ff_mlp_noda") == "ff_mlp" and defaults_section("qmix_mlp") == "qmix_mlp"
 
 
+#: The reference configs' attention widths, the same for every env (``<env>/qmix_atten.yaml``,
+#: ``refil.yaml``, ``qmix_atten_dropout.yaml``: attn_embed_dim 128, attn_n_heads 4, mixer flex_qmix with
+#: mixing_embed_dim 32, hypernet_embed 128, softmax_mixing_weights True); and its QMIX-MLP mixer
+#: (``qmix.yaml``: qmix, abs weights).
+REFERENCE_ATTENTION = {"attn_embed_dim": 128, "n_heads": 4, "mixing_embed_dim": 32, "hypernet_embed_dim": 128}
+REFERENCE_MIXERS = {"mlp": ("qmix", "abs"), "attention": ("flex_qmix", "softmax")}
+
+
+@pytest.mark.parametrize("env", mpev2.ENVS)
+def test_attention_widths_and_mixers_are_the_reference(env: str) -> None:
+    d = load_defaults(env)
+    assert {k: d["common"][k] for k in REFERENCE_ATTENTION} == REFERENCE_ATTENTION
+    for backbone, (mixer, activation) in REFERENCE_MIXERS.items():
+        assert (d[backbone]["mixer"], d[backbone]["hypernet_activation"]) == (mixer, activation), backbone
+    for method in METHODS:
+        cfg = build_config(env, method)
+        want = REFERENCE_MIXERS[METHODS[method]["backbone"]]
+        assert (cfg.resolved_mixer, cfg.resolved_hypernet_activation) == want, method
+
+
 @pytest.mark.parametrize("env", mpev2.ENVS)
 def test_common_equals_code_defaults(env: str) -> None:
     reference = QMIXConfig()

@@ -63,13 +63,18 @@ def random_obs(module: QMIXAgentModule, b: int, t: int, *, seed: int = 0) -> dic
     mask[..., 0] = 1
     entities = torch.randn(b, t, e, f, generator=g) * mask.unsqueeze(-1)
     last_action = torch.nn.functional.one_hot(torch.randint(0, N_ACTIONS, (b, t), generator=g), N_ACTIONS).float()
+    # Every row's last action, -1 (none) on some; the own row's is last_action's.
+    row_actions = torch.randint(-1, N_ACTIONS, (b, t, e), generator=g).to(torch.int8)
+    row_actions[..., 0] = last_action.argmax(-1).to(torch.int8)
     return {
         Keys.ENTITIES: entities,
         Keys.ENTITY_TYPE: torch.zeros(b, t, e, dtype=torch.int8),
         Keys.ENTITY_MASK: mask,
         Keys.LAST_ACTION: last_action,
+        Keys.ENTITY_LAST_ACTION: row_actions,
         Keys.STATE: torch.randn(b, t, e, f, generator=g),
         Keys.STATE_MASK: torch.ones(b, t, e, dtype=torch.int8),
+        Keys.STATE_LAST_ACTION: torch.randint(-1, N_ACTIONS, (b, t, e), generator=g).to(torch.int8),
     }
 
 
@@ -417,11 +422,13 @@ def test_separate_widths(backbone: str) -> None:
     module = build_agent(backbone, rnn_input_dim=12, rnn_hidden_dim=20, attn_embed_dim=8)
     gru = module.nets["gru"]
     assert (gru.input_size, gru.hidden_size) == (12, 20)
-    assert module.nets["head"].in_features == 20 and module.nets["encoder"].fc.out_features == 12
+    encoder = module.nets["encoder"]
+    fc = encoder.fc if backbone == "mlp" else encoder.fc2
+    assert module.nets["head"].in_features == 20 and fc.out_features == 12
     assert module.get_initial_state()[HIDDEN_STATE].shape == (20,)
     if backbone == "attention":
-        assert module.nets["encoder"].attn.embed_dim == 8
-        assert module.nets["encoder"].fc.in_features == 2 * 8 + N_ACTIONS
+        # The reference's fc2 reads the attention output only (8), tokens are attn_embed_dim wide.
+        assert encoder.embed_dim == 8 and encoder.fc1.out_features == 8 and fc.in_features == 8
     out = module.compute_q_values({Columns.OBS: random_obs(module, 2, 3)})
     assert out[QF_PREDS].shape == (2, 3, N_ACTIONS)
 
@@ -461,26 +468,41 @@ def test_plain_mlp_reads_every_capacity_slot() -> None:
 
 
 def reference_encoder(
-    enc: Any, ent: torch.Tensor, mask: torch.Tensor, last: torch.Tensor, weights: list | None = None
+    enc: Any,
+    ent: torch.Tensor,
+    mask: torch.Tensor,
+    row_actions: torch.Tensor,
+    attend: torch.Tensor | None = None,
+    weights: list | None = None,
 ) -> torch.Tensor:
-    """The attention encoder as its docstring states it, with plain torch modules: every row (plus
-    its last ``relative`` columns minus the own row's) through ``enc.token``, the own token
-    querying all tokens through ``nn.MultiheadAttention`` (absent rows masked, the own row
-    always present), then ``fc``. Appends the per-head weights ``[*lead, heads, E]`` to
+    """The attention encoder as its docstring states it (the reference code's EntityAttentionRNNAgent
+    up to the GRU), written plainly: every row ++ the one-hot of its last action (zeros for -1),
+    absent rows zeroed, through ``relu(fc1)``; ``q, k, v = in_trans(tokens)``; the own token's query
+    against every row's key per head (scaled dot product; absent rows masked, the own row always
+    present unless ``attend`` says which rows count), an all-masked softmax as 0; ``out_trans`` of
+    the heads' weighted values; ``relu(fc2)``. Appends the per-head weights ``[*lead, heads, E]`` to
     ``weights`` when given."""
-    e = ent.shape[-2]
-    rows = ent * mask.unsqueeze(-1)
-    if enc.relative:
-        tail = rows[..., -enc.relative :]
-        rows = torch.cat([rows, (tail - tail[..., :1, :]) * mask.unsqueeze(-1)], dim=-1)
-    tokens = enc.token(rows).reshape(-1, e, enc.attn.embed_dim)
-    ignore = ~mask.reshape(-1, e)
-    ignore[:, 0] = False
-    att, w = enc.attn(tokens[:, :1], tokens, tokens, key_padding_mask=ignore, average_attn_weights=False)
+    e, k, heads = ent.shape[-2], enc.embed_dim, enc.n_heads
+    d = k // heads
+    one_hot = (
+        torch.nn.functional.one_hot(row_actions.long().clamp(min=0), enc.n_actions) * (row_actions >= 0)[..., None]
+    )
+    x = torch.cat([ent, one_hot.to(ent.dtype)], dim=-1) * mask[..., None]
+    tokens = torch.relu(enc.fc1(x)).reshape(-1, e, k)
+    q, key, value = enc.in_trans(tokens).chunk(3, dim=-1)
+    q = q[:, 0].reshape(-1, heads, d)
+    key, value = key.reshape(-1, e, heads, d), value.reshape(-1, e, heads, d)
+    scores = torch.einsum("mhd,mehd->mhe", q, key) / d**0.5
+    if attend is None:
+        ignore = ~mask.reshape(-1, e)
+        ignore[:, 0] = False
+    else:
+        ignore = ~(attend & mask).reshape(-1, e)
+    w = torch.softmax(scores.masked_fill(ignore[:, None], float("-inf")), -1).nan_to_num(0.0)
     if weights is not None:
-        weights.append(w[:, :, 0].reshape(*ent.shape[:-2], -1, e).detach())
-    x = torch.cat([att[:, 0], tokens[:, 0], last.reshape(-1, last.shape[-1])], dim=-1)
-    return torch.relu(enc.fc(x)).reshape(*ent.shape[:-2], -1)
+        weights.append(w.reshape(*ent.shape[:-2], heads, e).detach())
+    out = enc.out_trans(torch.einsum("mhe,mehd->mhd", w, value).reshape(-1, k))
+    return torch.relu(enc.fc2(out)).reshape(*ent.shape[:-2], -1)
 
 
 def outputs_and_grads(enc: Any, fn: Any, *args: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -521,29 +543,39 @@ def attend_path(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch)
     return request.param
 
 
-@pytest.mark.parametrize("relative", [0, 4])
-def test_attention_encoder_equals_its_plain_reference(relative: int, attend_path: str) -> None:
-    """The folded encoder (per row only the token's hidden layer, its second Linear and the key and
-    value projections folded into the query, the output projection into fc, the bias inside the
-    matmul, only attended rows encoded, its own attention backward) gives the output, the per-head
-    attention weights and the gradient of every parameter of the plain reference, both when the
-    batch is one masked block and when it is sorted into blocks of equal row counts."""
+@pytest.mark.parametrize("imagined", [False, True])
+def test_attention_encoder_equals_its_plain_reference(imagined: bool, attend_path: str) -> None:
+    """The folded encoder (per row only the token, the key and value projections folded into the
+    query, out_trans into fc2, the bias inside the matmul, only attended rows encoded, its own
+    attention backward) gives the output, the per-head attention weights and the gradient of every
+    parameter of the plain definition, both when the batch is one masked block and when it is
+    sorted into blocks of equal row counts; also with REFIL's explicit attended rows (the own row
+    left out, agent-steps that attend no row)."""
     from rllib_ff.modules.agent import _AttentionEncoder
 
     torch.manual_seed(0)
-    enc = _AttentionEncoder(6, 5, 32, 16, 4, relative)
+    enc = _AttentionEncoder(6, 5, 32, 16, 4)
     ent = torch.randn(2, 3, 14, 6)
     mask = torch.rand(2, 3, 14) > 0.5
     mask[..., 12:] = False  # rows no query attends
     mask[0, 0, 0] = False  # a padding row: the own row still counts
     mask[1, 2, 1:] = False  # only the own row
+    acts = torch.randint(-1, 5, (2, 3, 14), dtype=torch.int8)
     ent[~mask] = float("nan")  # junk in padding never leaks through
-    last = torch.randn(2, 3, 5)
+    attend = None
+    if imagined:
+        attend = torch.rand(2, 3, 14) > 0.4
+        attend[0, 1, 0] = False  # the own row left out
+        attend[1, 0] = False  # no row at all
     enc.record_weights = True
-    out, grads = outputs_and_grads(enc, enc, ent, mask, last)
+    out, grads = outputs_and_grads(enc, lambda *xs: enc(*xs, attend), ent, mask, acts)
     ref_weights: list[torch.Tensor] = []
     ref, ref_grads = outputs_and_grads(
-        enc, functools.partial(reference_encoder, enc, weights=ref_weights), ent.nan_to_num(0.0), mask, last
+        enc,
+        functools.partial(reference_encoder, enc, attend=attend, weights=ref_weights),
+        ent.nan_to_num(0.0),
+        mask,
+        acts,
     )
     torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(enc.weights, ref_weights[0], rtol=1e-5, atol=1e-6)  # [B, T, heads, E]
@@ -736,7 +768,7 @@ def test_native_build_failure_warns_and_falls_back(monkeypatch: pytest.MonkeyPat
             assert native.attend_rows() is None
         assert agent._native_kernel(128, torch.float32, torch.device("cpu")) is None
         enc = agent._AttentionEncoder(6, 5, 32, 16, 4)
-        out = enc(torch.randn(3, 7, 6), torch.ones(3, 7, dtype=torch.bool), torch.zeros(3, 5))
+        out = enc(torch.randn(3, 7, 6), torch.ones(3, 7, dtype=torch.bool), torch.zeros(3, 7, dtype=torch.int8))
         assert out.shape == (3, 16) and torch.isfinite(out).all()
     finally:
         native._build.cache_clear()  # the next caller builds (loads) the real kernel again
@@ -793,29 +825,71 @@ def test_recorded_attention_weights_are_the_forward_pass_weights() -> None:
         build_agent("mlp").record_attention(True)
 
 
-def test_attention_relative_features_feed_rows_relative_to_self() -> None:
-    """Tokens see each row plus its last k columns minus the own row's (the reference builds them
-    so, and the encoder matches it); junk in absent rows never reaches the output; the number of
-    parameters does not depend on the number of rows."""
-    from rllib_ff.modules.agent import _AttentionEncoder
-
-    torch.manual_seed(0)
-    enc = _AttentionEncoder(6, 5, 16, 16, 4, relative=4)
-    assert enc.token[0].in_features == 6 + 4
-    ent = torch.randn(3, 14, 6)
-    mask = torch.rand(3, 14) > 0.3
-    mask[:, 0] = True
-    last = torch.zeros(3, 5)
-    out = enc(ent, mask, last)
-    torch.testing.assert_close(out, reference_encoder(enc, ent, mask, last), rtol=1e-5, atol=1e-6)
-    junk = ent.clone()
-    junk[~mask] = float("inf")
-    torch.testing.assert_close(enc(junk, mask, last), out)
-    small = build_agent("attention", relative_features=4)
-    big = build_agent("attention", max_entities=10, relative_features=4)
+def test_attention_sees_teammates_last_actions() -> None:
+    """A teammate's last action (its row's ``entity_last_action``) changes the agent's Q-values, as
+    its own does (through row 0); a non-agent row's, or an absent row's, value is never read
+    beyond its one-hot: -1 and an absent row give no input. The own ``last_action`` key is not
+    read (row 0 carries it). The number of parameters does not depend on the number of rows."""
+    module = build_agent("attention")
+    obs = random_obs(module, 2, 3, seed=5)
+    obs[Keys.ENTITY_MASK][..., 1] = 1  # a present teammate in row 1
+    q = q_values(module, obs)
+    for row in (0, 1):
+        other = {k: v.clone() for k, v in obs.items()}
+        other[Keys.ENTITY_LAST_ACTION][..., row] = (other[Keys.ENTITY_LAST_ACTION][..., row] + 2) % N_ACTIONS
+        assert not torch.allclose(q_values(module, other), q, atol=1e-6), row
+    ignored = {k: v.clone() for k, v in obs.items()}
+    ignored[Keys.LAST_ACTION] = torch.zeros_like(obs[Keys.LAST_ACTION])
+    torch.testing.assert_close(q_values(module, ignored), q)
+    absent = {k: v.clone() for k, v in obs.items()}
+    absent[Keys.ENTITY_MASK][..., 1] = 0
+    junk = {k: v.clone() for k, v in absent.items()}
+    junk[Keys.ENTITY_LAST_ACTION][..., 1] = 3
+    torch.testing.assert_close(q_values(module, junk), q_values(module, absent))
+    small = build_agent("attention")
+    big = build_agent("attention", max_entities=10)
     assert sum(p.numel() for p in small.parameters()) == sum(p.numel() for p in big.parameters())
+
+
+def test_attention_relative_features_are_refused() -> None:
+    """The old encoder's relative features no longer exist: a nonzero value (an old checkpoint's
+    model_config) is refused with a message; 0 (what old MLP checkpoints stored) is ignored."""
     with pytest.raises(ValueError, match="relative_features"):
-        build_agent("attention", relative_features=99)
+        build_agent("attention", relative_features=4)
+    build_agent("attention", relative_features=0)
+    build_agent("mlp", relative_features=0)
+
+
+#: Parameters of the reference code's EntityAttentionRNNAgent (flickerfusion305/FlickerFusion,
+#: src/modules/agents/entity_rnn_agent.py) at its Spread qmix_atten.yaml args (attn_embed_dim 128,
+#: attn_n_heads 4, rnn_input_dim 64, rnn_hidden_dim 64, entity_last_action True, n_actions 5,
+#: entity_shape 6 = 2 types + pos 2 + vel 2): obtained by instantiating that class with those args
+#: under the reference's own torch and summing ``p.numel()`` over ``parameters()``; fc1 11x128+128,
+#: in_trans 128x384, out_trans 128x128+128, fc2 128x64+64, GRUCell(64, 64), fc3 64x5+5.
+REFERENCE_SPREAD_AGENT_PARAMS = 100_741
+
+
+def test_attention_agent_has_the_reference_parameter_count() -> None:
+    """Spread's QMIX-Attention agent at the reference widths has exactly the reference network's
+    parameters (per layer, and in all)."""
+    module = build_agent("attention", rnn_input_dim=64, rnn_hidden_dim=64, attn_embed_dim=128, n_heads=4)
+    shapes = {k: tuple(p.shape) for k, p in module.nets.named_parameters()}
+    assert shapes == {
+        "encoder.fc1.weight": (128, 6 + N_ACTIONS),
+        "encoder.fc1.bias": (128,),
+        "encoder.in_trans.weight": (384, 128),
+        "encoder.out_trans.weight": (128, 128),
+        "encoder.out_trans.bias": (128,),
+        "encoder.fc2.weight": (64, 128),
+        "encoder.fc2.bias": (64,),
+        "gru.weight_ih": (192, 64),
+        "gru.weight_hh": (192, 64),
+        "gru.bias_ih": (192,),
+        "gru.bias_hh": (192,),
+        "head.weight": (N_ACTIONS, 64),
+        "head.bias": (N_ACTIONS,),
+    }
+    assert sum(p.numel() for p in module.nets.parameters()) == REFERENCE_SPREAD_AGENT_PARAMS
 
 
 def test_attention_weights_of_unattended_rows_are_zero() -> None:
@@ -1036,3 +1110,121 @@ def test_packed_q_values_with_target_equal_the_two_passes(backbone: str) -> None
     torch.testing.assert_close(both[QF_TARGET_PREDS], target, rtol=1e-5, atol=1e-6)
     assert both[QF_PREDS].requires_grad and not both[QF_TARGET_PREDS].requires_grad
     assert not torch.allclose(live, target)
+
+
+# ---------------------------------------------------------------------------- attention mixer
+#: Parameters of the reference code's FlexQMixer (flickerfusion305/FlickerFusion,
+#: src/modules/mixers/flex_qmix.py) at its Spread qmix_atten.yaml args (mixing_embed_dim 32,
+#: hypernet_embed 128, attn_n_heads 4, entity_last_action True: entity rows of 6 + 5), obtained by
+#: instantiating that class with those args under the reference's own torch and summing
+#: ``p.numel()`` over ``parameters()``: four attention hypernetworks of 11x128+128 (fc1), 128x384
+#: (in_trans), 128x128+128 (out_trans), 128x32+32 (fc2); none depends on the number of agents.
+REFERENCE_SPREAD_MIXER_PARAMS = 285_312
+
+
+def flex_state(b: int, t: int, n: int, r: int, d: int, *, seed: int = 0) -> Any:
+    """A random :class:`MixerState` ``[B, T, R, D]``: ``n`` agent rows first (agent 1 absent)."""
+    from rllib_ff.modules import MixerState
+
+    g = torch.Generator().manual_seed(seed)
+    mask = torch.rand(b, t, r, generator=g) < 0.7
+    mask[..., 0] = True
+    mask[..., 1] = False
+    rows = torch.randn(b, t, r, d, generator=g) * mask.unsqueeze(-1)
+    return MixerState(rows, mask)
+
+
+def test_flex_mixer_weights_are_softmaxes_over_the_embedding() -> None:
+    """With "softmax" (the reference's softmax_mixing_weights), every agent's w1 row sums to 1 over
+    the embedding axis (absent agents' too: their hypernetwork rows are 0, a uniform softmax), and
+    so does w_final; with "abs" they are |w|. q_tot is monotonic in every present agent's Q, and
+    an absent agent's Q does not change it."""
+    from rllib_ff.modules import FlexQMixer
+
+    torch.manual_seed(0)
+    n, r, d = 3, 7, 11
+    state = flex_state(2, 4, n, r, d)
+    agents = state.mask[..., :n]
+    for activation in ("softmax", "abs"):
+        mixer = FlexQMixer(5, d, embed_dim=8, hypernet_embed=16, n_heads=4, activation=activation)
+        w1, b1, w_final, v = mixer.mixing_weights(state, n)
+        assert w1.shape == (2, 4, n, 8) and b1.shape == w_final.shape == (2, 4, 8) and v.shape == (2, 4)
+        assert (w1 >= 0).all() and (w_final >= 0).all()
+        if activation == "softmax":
+            torch.testing.assert_close(w1.sum(-1), torch.ones(2, 4, n))
+            torch.testing.assert_close(w_final.sum(-1), torch.ones(2, 4))
+        q = torch.randn(2, 4, n, requires_grad=True)
+        q_tot = mixer(q, state, agents)
+        (grad,) = torch.autograd.grad(q_tot.sum(), q)
+        assert (grad[agents] >= 0).all() and (grad[~agents] == 0).all()
+        other = q.detach().clone()
+        other[..., 1] = 100.0  # agent 1 is absent
+        torch.testing.assert_close(mixer(other, state, agents), q_tot.detach())
+
+
+def test_flex_mixer_means_over_every_agent_slot() -> None:
+    """b1, w_final and V average the hypernetworks' agent rows over all N slots (absent or unused
+    slots count as zeros, as the reference's mean over its n_agents): mixing the first n slots of N
+    equals mixing N slots of which the last ones are absent."""
+    from rllib_ff.modules import FlexQMixer, MixerState
+
+    torch.manual_seed(1)
+    n, big, d = 2, 4, 11
+    state = flex_state(2, 3, n, 6, d, seed=2)
+    mixer = FlexQMixer(big, d, embed_dim=8, hypernet_embed=16, n_heads=2)
+    pad_rows = torch.zeros(2, 3, big - n, d)
+    padded = MixerState(
+        torch.cat([state.rows[..., :n, :], pad_rows, state.rows[..., n:, :]], dim=-2),
+        torch.cat([state.mask[..., :n], torch.zeros(2, 3, big - n, dtype=torch.bool), state.mask[..., n:]], dim=-1),
+    )
+    q = torch.randn(2, 3, n)
+    q_padded = torch.cat([q, torch.randn(2, 3, big - n)], dim=-1)
+    torch.testing.assert_close(
+        mixer(q, state, state.mask[..., :n]), mixer(q_padded, padded, padded.mask[..., :big]), rtol=1e-5, atol=1e-6
+    )
+
+
+def test_flex_mixer_has_the_reference_parameter_count() -> None:
+    """Spread's attention mixer at the reference widths has exactly the reference FlexQMixer's
+    parameters (independent of N, as there)."""
+    spaces = env_spaces("spread")
+    for n_agents in (7, 8):
+        module = MixerModule(
+            observation_space=spaces[0],
+            action_space=spaces[1],
+            model_config={
+                "mixer": "flex_qmix",
+                "n_agents": n_agents,
+                "n_features": 6,
+                "n_actions": N_ACTIONS,
+                "hypernet_activation": "softmax",
+            },
+        )
+        assert sum(p.numel() for p in module.parameters()) == REFERENCE_SPREAD_MIXER_PARAMS
+
+
+def test_entity_state_puts_agent_slots_first_with_their_last_actions() -> None:
+    """entity_state: row k is agent slot k's state row (the agent block holds the observing slots
+    in slot order: slot 2 sits in block row 1 when slot 1 is absent), then the other rows; each row
+    ++ the one-hot of its state_last_action (zeros for -1 and for absent rows)."""
+    from rllib_ff.modules import entity_state
+
+    e, f, n_rows = 6, 2, 3  # agent block of 3 rows, then 3 other rows
+    state = torch.arange(e * f, dtype=torch.float32).reshape(1, e, f) + 1
+    state_mask = torch.tensor([[1, 1, 0, 1, 0, 1]])
+    last = torch.tensor([[4, -1, 2, 3, 1, -1]])
+    present = torch.tensor([[True, False, True]])
+    out = entity_state(state, state_mask, last, present, n_actions=5, n_agent_rows=n_rows)
+    assert out.mask.tolist() == [[True, False, True, True, False, True]]
+    one_hot = torch.eye(5)
+    want = torch.stack(
+        [
+            torch.cat([state[0, 0], one_hot[4]]),  # slot 0: block row 0
+            torch.zeros(f + 5),  # slot 1: absent
+            torch.cat([state[0, 1], torch.zeros(5)]),  # slot 2: block row 1 (its first step: -1)
+            torch.cat([state[0, 3], one_hot[3]]),  # the other rows, as they are
+            torch.zeros(f + 5),
+            torch.cat([state[0, 5], torch.zeros(5)]),
+        ]
+    )
+    torch.testing.assert_close(out.rows[0], want)

@@ -28,7 +28,8 @@ from rllib_ff.qmix.episodes import EpisodeCols as C
 from rllib_ff.qmix.qmix import QMIXConfig
 from rllib_ff.qmix.replay import stack_episodes
 
-ATTENTION = {"backbone": "attention", "hypernet_activation": "softmax", "relative_features": 4}
+#: QMIX-Attention: its defaults are the reference's (the flex_qmix mixer with softmax weights).
+ATTENTION = {"backbone": "attention"}
 
 
 @pytest.fixture(scope="module")
@@ -76,17 +77,45 @@ def test_draw_groups_per_episode() -> None:
 
 
 def test_group_masks_partition_the_present_entities(dims) -> None:
+    """Every present row is in exactly one of the two views. As in the reference code, the own row
+    is in the in-group view and not in the out-group view of an agent that has a group; an agent
+    absent at the episode's first step has none (slot 1 of the second episode enters at step 1):
+    it attends nothing in its in-group view and every present row, itself included, out of group."""
     batch = refil_batch(dims)
     out = refil.refil_inputs(batch, refil.draw_groups(np.random.default_rng(3), 2, dims["E"]))
     present = torch.as_tensor(batch[C.OBS_ENTITY_MASK]) != 0
     in_mask, out_mask = imagined_masks(present, torch.as_tensor(out[refil.IN_GROUP]))
-    own = torch.zeros_like(present)
-    own[..., 0] = True
-    own &= present
-    # Every present row is in exactly one of the two views, except the own row (the query) in both.
     assert torch.equal(in_mask | out_mask, present)
-    assert torch.equal(in_mask & out_mask, own)
-    assert bool((in_mask & ~own).any()) and bool((out_mask & ~own).any()), "fixture must fill both groups"
+    assert not bool((in_mask & out_mask).any())
+    has_group = torch.as_tensor(out[refil.GROUP][:, None, :, None][:, :, : present.shape[2]] >= 0)
+    has_group = has_group.squeeze(-1).expand(present.shape[:3])
+    agent_present = present[..., 0]
+    assert torch.equal(in_mask[..., 0], agent_present & has_group)  # own row: in group ...
+    assert torch.equal(out_mask[..., 0], agent_present & ~has_group)  # ... never out of group, if it has one
+    late = agent_present[1, :, 1]  # the agent that entered at step 1: no group
+    assert bool(late.any()) and not bool(in_mask[1, :, 1].any())
+    assert torch.equal(out_mask[1, :, 1][late], present[1, :, 1][late])
+    assert bool(((in_mask | out_mask) & ~present).sum() == 0)
+    rest = torch.zeros_like(present)
+    rest[..., 1:] = True
+    assert bool((in_mask & rest).any()) and bool((out_mask & rest).any()), "fixture must fill both groups"
+
+
+def test_entities_absent_at_the_first_step_belong_to_no_group(dims) -> None:
+    """slot_groups: the draw's group where the slot is present at the episode's first step, -1
+    elsewhere; an observed row of such an entity is out of every agent's group (seen out of group)."""
+    batch = refil_batch(dims)
+    group_a = refil.draw_groups(np.random.default_rng(4), 2, dims["E"])
+    out = refil.refil_inputs(batch, group_a)
+    start = batch[C.STATE_MASK][:, 0] != 0
+    want = np.where(start, np.where(group_a, refil.GROUP_A, refil.GROUP_B), refil.NO_GROUP)
+    assert np.array_equal(out[refil.GROUP], want) and (~start).any()
+    slot = refil.match_rows(
+        batch[C.OBS_ENTITIES], batch[C.OBS_ENTITY_MASK], batch[C.STATE][:, :, None], batch[C.STATE_MASK][:, :, None]
+    )
+    b = np.arange(2)[:, None, None, None]
+    of_no_group = (slot >= 0) & (out[refil.GROUP][b, np.maximum(slot, 0)] == refil.NO_GROUP)
+    assert of_no_group.any() and not out[refil.IN_GROUP][of_no_group].any()
 
 
 def test_rows_get_the_group_of_their_state_slot(dims) -> None:
@@ -98,11 +127,13 @@ def test_rows_get_the_group_of_their_state_slot(dims) -> None:
     )
     b, t, i = np.nonzero(batch[C.PRESENT])
     assert (slot[b, t, i, 0] == i).all()  # the own row is the agent's own slot
-    assert (out[refil.AGENT_GROUP][b, t, i] == group_a[b, i]).all()
+    group = refil.slot_groups(group_a, batch[C.STATE_MASK][:, 0])
+    assert (out[refil.AGENT_GROUP][b, t, i] == (group[b, i] == refil.GROUP_A)).all()
     present = batch[C.OBS_ENTITY_MASK] != 0
     assert (slot[present] >= 0).all() and (slot[~present] == -1).all()
     for bb, tt, ii, jj in zip(*np.nonzero(present), strict=True):
-        assert out[refil.IN_GROUP][bb, tt, ii, jj] == (group_a[bb, slot[bb, tt, ii, jj]] == group_a[bb, ii])
+        g_row, g_own = group[bb, slot[bb, tt, ii, jj]], group[bb, ii]
+        assert out[refil.IN_GROUP][bb, tt, ii, jj] == (g_row == g_own != refil.NO_GROUP)
 
 
 def test_unmatched_rows_count_as_in_group(dims) -> None:
@@ -128,11 +159,23 @@ def test_imagined_q_respects_the_masks(dims) -> None:
     obs = {
         Keys.ENTITIES: torch.randn(m, e, f, generator=g) * mask.unsqueeze(-1),
         Keys.ENTITY_MASK: mask,
+        Keys.ENTITY_LAST_ACTION: torch.randint(-1, dims["A"], (m, e), generator=g).to(torch.int8),
         Keys.LAST_ACTION: torch.eye(dims["A"])[torch.randint(0, dims["A"], (m,), generator=g)],
     }
     in_group = torch.ones(m, e, dtype=torch.bool)
     in_group[:, 2] = in_group[:, 5] = False  # rows 2 and 5 are in the other group
+    in_group[-1] = False  # the last agent-step's agent has no group
+    module.record_attention(True)
     base = imagined_q(module, obs, in_group)
+    # Attention weights of the stacked views [3M, heads, E]: the own row gets weight in the in-group
+    # view of an agent with a group and never in its out-group view; an agent of no group attends
+    # nothing in group and every present row (itself included) out of group.
+    w = module.attention_weights()
+    w_in, w_out = w[m : 2 * m].sum(1), w[2 * m :].sum(1)  # [M, E], summed over heads
+    assert (w_in[:-1, 0] > 0).all() and (w_out[:-1, 0] == 0).all()
+    assert (w_out[:-1, 2] > 0).all() and (w_in[:-1, 2] == 0).all()
+    assert (w_in[-1] == 0).all() and (w_out[-1][mask[-1] != 0] > 0).all()
+    module.record_attention(False)
     full = module.compute_q_values_packed(obs, [m])[QF_PREDS].detach()
     torch.testing.assert_close(base[QF_PREDS], full, rtol=1e-6, atol=1e-6)  # the full view is the plain Q
 
@@ -144,7 +187,9 @@ def test_imagined_q_respects_the_masks(dims) -> None:
     out_changed, in_changed = changed(5), changed(3)
     assert torch.equal(out_changed[QF_PREDS_IN], base[QF_PREDS_IN])  # an out-of-group entity: in-group Q as is
     assert not torch.allclose(out_changed[QF_PREDS_OUT], base[QF_PREDS_OUT])
-    assert torch.equal(in_changed[QF_PREDS_OUT], base[QF_PREDS_OUT])  # an in-group entity: out-group Q as is
+    # An in-group entity: out-group Q as is (but for the agent of no group, which sees it out of group).
+    assert torch.equal(in_changed[QF_PREDS_OUT][:-1], base[QF_PREDS_OUT][:-1])
+    assert not torch.allclose(in_changed[QF_PREDS_OUT][-1], base[QF_PREDS_OUT][-1])
     assert not torch.allclose(in_changed[QF_PREDS_IN], base[QF_PREDS_IN])
 
 
@@ -160,7 +205,7 @@ def test_imagined_mixing_reads_each_group_state(dims) -> None:
     other group's: with every agent in group A and out-group Qs of 0 (abs weights), group B's state
     cannot matter; an agent in group B makes it matter; relabelling the groups changes nothing."""
     torch.manual_seed(0)
-    mixer = make_config(hypernet_activation="abs").build_learner().module[MIXER_MODULE]
+    mixer = make_config(mixer="qmix", hypernet_activation="abs").build_learner().module[MIXER_MODULE]
     g = torch.Generator().manual_seed(2)
     n, s = 3, mixer.mixer.state_dim
     q_in, q_out = torch.randn(4, n, generator=g), torch.zeros(4, n)
@@ -176,6 +221,47 @@ def test_imagined_mixing_reads_each_group_state(dims) -> None:
     split = torch.tensor([True, True, False]).expand(4, n)
     assert not torch.allclose(mix((state_a, state_b), split), mix((state_a, state_b + 1.0), split))
     torch.testing.assert_close(mix((state_a, state_b), split), mix((state_b, state_a), ~split))
+
+
+def test_flex_imagined_mixing_attends_each_group(dims) -> None:
+    """The attention mixer's imagined w1 (the reference's imagine path): agent ``i``'s in-group row
+    attends only its own group's entities, its out-group row only the other group's; an entity of
+    neither group (absent at the episode's first step) changes neither row, while it still changes
+    the full-state b1 (every present row)."""
+    from rllib_ff.modules import MixerState
+
+    torch.manual_seed(0)
+    mixer = make_config(**ATTENTION).build_learner().module[MIXER_MODULE]
+    assert mixer.kind == "flex_qmix"
+    n_agents = mixer.mixer.n_agents
+    e, d = dims["E"], dims["F"] + dims["A"]
+    n = 3
+    group = torch.full((1, e), -1, dtype=torch.int8)
+    group[0, :n] = torch.tensor([0, 0, 1])  # agents 0, 1 in A, agent 2 in B
+    other = n_agents  # the first non-agent slot: group A; the next: B; the one after: none
+    group[0, other], group[0, other + 1] = 0, 1
+    masks = mixer.imagined_groups(group, torch.ones(1, 1, n, dtype=torch.bool), None, None, n)["group_masks"]
+    r = n + e - n_agents
+    g = torch.Generator().manual_seed(3)
+    rows = torch.randn(1, 1, r, d, generator=g)
+    mask = torch.zeros(1, 1, r, dtype=torch.bool)
+    mask[..., : n + 3] = True
+    def weights(row: int) -> tuple[torch.Tensor, torch.Tensor]:
+        changed = rows.clone()
+        changed[..., row, :] += 2.0
+        w1, b1, _, _ = mixer.mixer.mixing_weights(MixerState(changed, mask), n, group_masks=masks)
+        return w1[0, 0], b1[0, 0]
+
+    base_w1, base_b1 = weights(r - 1)  # an absent row: no change at all
+    w_a, _ = weights(n)  # an entity of group A
+    w_none, b_none = weights(n + 2)  # an entity of no group
+    in_rows, out_rows = slice(0, n), slice(n, 2 * n)
+    assert not torch.allclose(w_a[in_rows][:2], base_w1[in_rows][:2])  # A's agents see it in group
+    torch.testing.assert_close(w_a[in_rows][2], base_w1[in_rows][2])  # B's agent: not in group ...
+    assert not torch.allclose(w_a[out_rows][2], base_w1[out_rows][2])  # ... but out of group
+    torch.testing.assert_close(w_a[out_rows][:2], base_w1[out_rows][:2])
+    torch.testing.assert_close(w_none, base_w1)  # neither group: in no w1 row
+    assert not torch.allclose(b_none, base_b1)  # the full-state hypernetworks still see it
 
 
 # ---------------------------------------------------------------------------- loss
@@ -221,7 +307,7 @@ def test_loss_combines_td_and_imagined_td(dims) -> None:
 def test_new_groups_every_batch(dims) -> None:
     learner = make_config(**ATTENTION, refil_lambda=0.5).build_learner()
     batch = refil_batch(dims)
-    first, second = (learner.with_refil_groups(batch)[refil.GROUP_A] for _ in range(2))
+    first, second = (learner.with_refil_groups(batch)[refil.GROUP] for _ in range(2))
     assert not np.array_equal(first, second)
     assert learner.with_refil_groups(batch) is not batch
     off = make_config(**ATTENTION).build_learner()

@@ -17,10 +17,22 @@ from rllib_ff.modules.agent import (
     QMIXAgentModule,
     imagined_masks,
 )
-from rllib_ff.modules.mixer import HYPERNET_ACTIVATIONS, MIXERS, MixerModule, QMixer, VDNMixer, state_features
+from rllib_ff.modules.mixer import (
+    FLEX_QMIX,
+    HYPERNET_ACTIVATIONS,
+    MIXERS,
+    FlexQMixer,
+    MixerModule,
+    MixerState,
+    QMixer,
+    VDNMixer,
+    entity_state,
+    state_features,
+)
 
 __all__ = [
     "BACKBONES",
+    "FLEX_QMIX",
     "HIDDEN_STATE",
     "HYPERNET_ACTIVATIONS",
     "MIXERS",
@@ -29,10 +41,13 @@ __all__ = [
     "QF_PREDS_OUT",
     "QF_TARGET_PREDS",
     "RESETS",
+    "FlexQMixer",
     "MixerModule",
+    "MixerState",
     "QMIXAgentModule",
     "QMixer",
     "VDNMixer",
+    "entity_state",
     "imagined_masks",
     "state_features",
 ]

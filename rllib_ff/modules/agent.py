@@ -3,7 +3,8 @@
 One :class:`QMIXAgentModule` is shared by all agents (parameter sharing). It reads the
 entity-observation dict of the env <-> algorithm contract (``mpev2.core``: ``entities`` ``(E, F)``
 rows grouped in fixed blocks of ``type_caps[l]`` rows per entity type, present entities first,
-the agent's own row first, zero padding rows; ``entity_mask``; ``last_action``) and outputs one
+the agent's own row first, zero padding rows; ``entity_mask``; ``last_action``; the attention
+backbone also ``entity_last_action``) and outputs one
 Q-value per discrete action, through a GRU cell that carries the agent's memory.
 
 ``model_config`` keys
@@ -27,9 +28,7 @@ Q-value per discrete action, through a GRU cell that carries the agent's memory.
   which dropout its inputs went through (evaluation rebuilds it from here).
 - ``n_heads``: int > 0, attention heads (``"attention"`` only, default 4); ``attn_embed_dim`` must
   be divisible by it.
-- ``relative_features``: int >= 0 (``"attention"`` only, default 0): the last ``k`` feature
-  columns of every row are also given relative to the agent's own row (MPEv2: 4, position and
-  velocity), since tokens are embedded one by one and cannot otherwise subtract.
+- ``relative_features``: removed (the old attention encoder's); a nonzero value is refused.
 
 Unknown keys (e.g. RLlib's ``DefaultModelConfig`` fields merged in by an algorithm config)
 are ignored.
@@ -39,27 +38,30 @@ Networks
 - ``mlp``: ``x = concat(first mlp_rows[l] rows of every block l (rows with entity_mask == 0
   zeroed), flattened, last_action) -> Linear(rnn_input_dim) -> ReLU -> GRUCell(rnn_hidden_dim) ->
   Linear(A)``.
-- ``attention``: ``token = Linear(F + k, attn_embed_dim) -> ReLU -> Linear(attn_embed_dim,
-  attn_embed_dim)`` per entity row (the row, plus its last ``k = relative_features`` columns minus
-  the own row's; computed for attended rows only); one multi-head attention layer in which the
-  agent's own token (row 0) queries all rows (rows with ``entity_mask == 0`` get no weight; row 0
-  always counts as present); then
-  ``concat(attention output, own token, last_action) -> Linear(rnn_input_dim) -> ReLU -> GRUCell(
-  rnn_hidden_dim) -> Linear(A)``. No parameter depends on ``E``, so one module runs with any
-  number of entities. Computed so that, per row, only the token MLP's hidden layer is
-  evaluated and only for the rows the agent-step attends: the token's second Linear and the key
-  and value projections are folded into the single query, and (for learner batches) the output
-  projection into ``fc`` (exact up to float rounding; see
-  ``_AttentionEncoder._own_query_attention``); and the rows' hidden layers are made, used and
-  dropped, never stored: the backward makes them again (on a 2-core CPU the update is bound by
-  memory traffic, not arithmetic). That per-row part runs in a native C++ kernel
-  (``csrc/attend_rows.cpp``, compiled on first use by :mod:`rllib_ff.modules.native`; about 1.25x
-  faster for the whole Spread update) on each agent-step's attended rows, one agent-step at a
-  time (``_AttendRaggedRows``). Without the kernel (no compiler, ``RLLIB_FF_NATIVE=0``, a GPU, or
-  widths it is not compiled for: ``attn_embed_dim`` not 16, 32, 64, 128 or 256) the same values and
-  gradients come from torch ops: learner batches are sorted by their agent-steps' number of
-  attended rows, so that every block of ``_AttendHiddenRows`` holds agent-steps of one count and
-  no ignored row (``_attend_layout``), and acting batches are one masked block.
+- ``attention`` (the reference code's ``EntityAttentionRNNAgent``, ``flickerfusion305/FlickerFusion``
+  ``src/modules/agents/entity_rnn_agent.py`` with ``src/modules/layers/attention.py``): per row,
+  ``token = ReLU(fc1(row ++ one_hot(entity_last_action)))`` (``fc1: Linear(F + A, attn_embed_dim)``;
+  an agent row carries that agent's previous action, every other row zeros, so an agent sees its
+  teammates' last actions); one multi-head attention layer (``n_heads``) in which the own row's
+  token (row 0) is the only query: ``[q; k; v] = in_trans(token)`` (one bias-free Linear to
+  ``3 attn_embed_dim``), per head ``softmax(q . k / sqrt(d))`` over the attended rows (rows with
+  ``entity_mask == 0`` get no weight; row 0 always counts), ``out_trans`` (Linear with bias) of the
+  heads' weighted values; then ``ReLU(fc2(attention output)) -> GRUCell(rnn_hidden_dim) ->
+  Linear(A)`` (``fc2: Linear(attn_embed_dim, rnn_input_dim)``; ``last_action`` is not read: the own
+  row carries it). No parameter depends on ``E``, so one module runs with any number of entities.
+  Computed so that, per row, only the token is evaluated and only for the rows the agent-step
+  attends: the key projection is folded into the query, the value projection applied after the
+  weighted sum of tokens, and (for learner batches) ``out_trans`` folded into ``fc2`` (exact up to
+  float rounding; see ``_AttentionEncoder._own_query_attention``); and the rows' tokens are made,
+  used and dropped, never stored: the backward makes them again (on a 2-core CPU the update is
+  bound by memory traffic, not arithmetic). That per-row part runs in a native C++ kernel
+  (``csrc/attend_rows.cpp``, compiled on first use by :mod:`rllib_ff.modules.native`) on each
+  agent-step's attended rows, one agent-step at a time (``_AttendRaggedRows``). Without the kernel
+  (no compiler, ``RLLIB_FF_NATIVE=0``, a GPU, or widths it is not compiled for: ``attn_embed_dim``
+  not 16, 32, 64, 128 or 256) the same values and gradients come from torch ops: learner batches
+  are sorted by their agent-steps' number of attended rows, so that every block of
+  ``_AttendHiddenRows`` holds agent-steps of one count and no ignored row (``_attend_layout``),
+  and acting batches are one masked block.
 
 Batches
 -------
@@ -84,13 +86,15 @@ Batches
   network's Q-values of the same packed sequences, ``{QF_PREDS, QF_TARGET_PREDS}``, each ``[M, A]``
   (the target's without gradient); the two GRU cells step side by side in one unroll.
 - ``compute_q_values_imagined_packed(obs, batch_sizes, in_group)`` (REFIL's learner, attention
-  only): packed like the above, plus ``in_group [M, E]`` bool (the row's entity shares the agent's
-  random group). Returns ``{QF_PREDS, QF_PREDS_IN, QF_PREDS_OUT}``, each ``[M, A]``: the full view
-  and the two imagined views, which are the same network with the attention mask narrowed by
-  :func:`imagined_masks` (in-group: present rows of the agent's group; out-group: present rows of
-  the other group; the own row 0 always, as the query). The three run as one stacked batch
-  through the encoder and side by side through the GRU, each from the initial state; a row
-  outside a view is zeroed like a padding row, so its features cannot reach that view's Q.
+  only): packed like the above, plus ``in_group [M, E]`` bool (the row's entity and the agent are in
+  the same one of the two random groups). Returns ``{QF_PREDS, QF_PREDS_IN, QF_PREDS_OUT}``, each
+  ``[M, A]``: the full view and the two imagined views, which are the same network with the
+  attended rows narrowed by :func:`imagined_masks` (in-group: the present rows with ``in_group``,
+  the own row among them when the agent has a group; out-group: the other present rows, never the
+  own row of an agent with a group). The own token stays the query in every view; a view that
+  attends no row gives the attention output ``out_trans``'s bias (the reference's all-masked
+  softmax turned to 0). The three run as one stacked batch through the encoder and side by side
+  through the GRU, each from the initial state.
 - ``forward_inference`` / ``forward_exploration`` (env runners): obs ``[B, 1, ...]`` and
   ``STATE_IN`` ``{HIDDEN_STATE: [B, H]}``; returns ``{Columns.ACTIONS: [B, 1] int64,
   Columns.STATE_OUT: {HIDDEN_STATE: [B, H]}}``. The actions keep the time axis because RLlib's
@@ -157,8 +161,13 @@ QF_TARGET_PREDS = "qf_target_preds"
 #: Keys of :meth:`QMIXAgentModule.compute_q_values_imagined_packed`: REFIL's in-group / out-group Q-values.
 QF_PREDS_IN = "qf_preds_in_group"
 QF_PREDS_OUT = "qf_preds_out_group"
+#: Internal obs key of the attention encoder: the rows each agent-step attends (REFIL's imagined views).
+ATTEND = "_attend"
 #: Allowed ``model_config["backbone"]`` values.
 BACKBONES = ("mlp", "attention")
+
+#: A ``model_config`` key of the old attention encoder; refused when set (see ``setup``).
+REMOVED_RELATIVE_FEATURES = "relative_features"
 
 _DEFAULT_RNN_DIM = 64
 _DEFAULT_ATTN_EMBED_DIM = 128
@@ -190,18 +199,21 @@ def _positive_int(cfg: Mapping[str, Any], key: str, default: int) -> int:
 
 
 def imagined_masks(entity_mask: torch.Tensor, in_group: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """REFIL's two imagined views of ``entity_mask [.., E]``: ``(in-group, out-group)`` bool masks.
+    """REFIL's two imagined views of ``entity_mask [.., E]``: ``(in-group, out-group)`` bool masks of
+    the rows each view attends.
 
-    ``in_group [.., E]`` bool says which rows' entities share the agent's group. The in-group view
-    keeps the present rows of the agent's group, the out-group view those of the other group; both
-    keep the own row 0 (the attention query, which the encoder always attends), so together they
-    partition the present rows other than row 0.
+    ``in_group [.., E]`` bool: the row's entity and the agent both belong to the same one of the two
+    random groups (:func:`rllib_ff.qmix.refil.refil_inputs`; an entity absent at the episode's first
+    step belongs to neither). The in-group view attends the present rows with ``in_group``, the
+    out-group view every other present row; so, as in the reference code
+    (``ImagineEntityAttentionRNNAgent``), the own row is in the in-group view and not in the
+    out-group view, an entity of neither group is seen only out of group, and an agent of neither
+    group attends nothing in its in-group view and every present row (itself included) in its
+    out-group view.
     """
     present = entity_mask != 0
-    own = torch.zeros_like(present)
-    own[..., 0] = True
     in_group = in_group.bool()
-    return present & (in_group | own), present & (~in_group | own)
+    return present & in_group, present & ~in_group
 
 
 class _MLPEncoder(nn.Module):
@@ -212,6 +224,11 @@ class _MLPEncoder(nn.Module):
         # Non-persistent: an index, not a weight (never synced, never checkpointed).
         self.register_buffer("rows", torch.as_tensor(list(rows), dtype=torch.long), persistent=False)
         self.fc = nn.Linear(len(rows) * n_features + n_actions, out_dim)
+
+    @staticmethod
+    def inputs(obs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
+        """``(entities, mask, last_action)`` of an obs dict, as :meth:`forward` takes them."""
+        return obs[Keys.ENTITIES].float(), obs[Keys.ENTITY_MASK] != 0, obs[Keys.LAST_ACTION].float()
 
     def forward(self, entities: torch.Tensor, mask: torch.Tensor, last_action: torch.Tensor) -> torch.Tensor:
         return self.encode(self.prepare(entities, mask, last_action))
@@ -244,15 +261,19 @@ def _block_spans(rows: torch.Tensor, blocks: Sequence[tuple[int, int]]) -> Itera
     """``(first agent-step, n, rows [n, c, F])`` of every block ``(n, c)`` of packed ``rows [P, F]``."""
     lo = p = 0
     for n, c in blocks:
-        yield lo, n, rows[p : p + n * c].view(n, c, -1)
+        yield lo, n, rows[p : p + n * c].view(n, c, rows.shape[-1])
         lo, p = lo + n, p + n * c
 
 
 def _softmax_last(scores: torch.Tensor) -> torch.Tensor:
     """``torch.softmax(scores, -1)`` in place, for a short last axis (the rows of one agent-step),
-    where torch's kernel is ~3x slower than these three vectorised ops."""
-    scores = scores.sub_(scores.amax(-1, keepdim=True)).exp_()
-    return scores.div_(scores.sum(-1, keepdim=True))
+    where torch's kernel is ~3x slower than these vectorised ops; all 0 where every score is -inf
+    (an agent-step that attends no row, as the reference code's NaN-to-0), and for an empty axis."""
+    if not scores.shape[-1]:
+        return scores
+    high = scores.amax(-1, keepdim=True).clamp_(min=torch.finfo(scores.dtype).min)
+    scores = scores.sub_(high).exp_()
+    return scores.div_(scores.sum(-1, keepdim=True).clamp_(min=torch.finfo(scores.dtype).tiny))
 
 
 class _AttendHiddenRows(torch.autograd.Function):
@@ -454,8 +475,8 @@ class _AttendInputs(NamedTuple):
     ``n_rows = M * e``; the rows' layout: with the native ``kernel``, :func:`_ragged_layout`'s
     ``flat, start`` (``inverse`` None, ``blocks`` empty, ``ignore`` None), else (``kernel`` and
     ``start`` None) the inverse of :func:`_attend_layout`'s ``order`` (None when it keeps the
-    order) and its ``flat, blocks, ignore``; the packed attended rows ``[P, F + k + 1]`` and own
-    rows ``[M, F + k + 1]`` (with the bias column) and ``last_action [M, A]``, in the layout's
+    order) and its ``flat, blocks, ignore``; the packed attended rows ``[P, F + A + 1]`` and own
+    rows ``[M, F + A + 1]`` (features, last-action one-hot, the bias column), in the layout's
     order."""
 
     lead: torch.Size
@@ -469,22 +490,31 @@ class _AttendInputs(NamedTuple):
     start: torch.Tensor | None
     rows: torch.Tensor
     own: torch.Tensor
-    last_action: torch.Tensor
+
+
+def _row_action_one_hot(row_actions: torch.Tensor, n_actions: int, dtype: torch.dtype) -> torch.Tensor:
+    """``[..., A]`` one-hot of ``row_actions [...]`` (``entity_last_action``); zeros where it is
+    negative (no previous action)."""
+    return (row_actions.long().unsqueeze(-1) == torch.arange(n_actions, device=row_actions.device)).to(dtype)
 
 
 class _AttentionEncoder(nn.Module):
-    """Per-row token MLP, own token (row 0) attends over present rows, then Linear -> ReLU."""
+    """The reference code's ``EntityAttentionRNNAgent`` up to the GRU (see the module docstring):
+    ``fc1`` token per row, one multi-head attention layer queried by the own row's token, ``fc2``."""
 
-    def __init__(
-        self, n_features: int, n_actions: int, embed_dim: int, out_dim: int, n_heads: int, relative: int = 0
-    ) -> None:
+    def __init__(self, n_features: int, n_actions: int, embed_dim: int, out_dim: int, n_heads: int) -> None:
         super().__init__()
-        self.relative = relative
-        self.token = nn.Sequential(
-            nn.Linear(n_features + relative, embed_dim), nn.ReLU(), nn.Linear(embed_dim, embed_dim)
-        )
-        self.attn = nn.MultiheadAttention(embed_dim, n_heads, batch_first=True)
-        self.fc = nn.Linear(2 * embed_dim + n_actions, out_dim)
+        if embed_dim % n_heads:
+            raise ValueError(f"embed_dim ({embed_dim}) must be divisible by n_heads ({n_heads})")
+        self.n_actions = n_actions
+        self.n_heads = n_heads
+        self.embed_dim = embed_dim
+        #: Token of a row: ``relu(fc1(features ++ one_hot(entity_last_action)))``.
+        self.fc1 = nn.Linear(n_features + n_actions, embed_dim)
+        #: Query, key and value projections in one bias-free Linear (``[W_q; W_k; W_v]``).
+        self.in_trans = nn.Linear(embed_dim, 3 * embed_dim, bias=False)
+        self.out_trans = nn.Linear(embed_dim, embed_dim)
+        self.fc2 = nn.Linear(embed_dim, out_dim)
 
     #: When True, :meth:`forward` keeps the attention weights of its last call in :attr:`weights`
     #: (for analysis: the same forward pass, nothing recomputed).
@@ -492,67 +522,87 @@ class _AttentionEncoder(nn.Module):
     #: ``[*lead, n_heads, E]`` weights of the last recorded forward (0 on unattended rows), or None.
     weights: torch.Tensor | None = None
 
-    def forward(self, entities: torch.Tensor, mask: torch.Tensor, last_action: torch.Tensor) -> torch.Tensor:
-        return self.encode(self.prepare(entities, mask, last_action))
+    @staticmethod
+    def inputs(obs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor | None, ...]:
+        """``(entities, mask, entity_last_action, attend)`` of an obs dict, as :meth:`forward` takes
+        them (``attend``: REFIL's imagined views only, else None)."""
+        return obs[Keys.ENTITIES].float(), obs[Keys.ENTITY_MASK] != 0, obs[Keys.ENTITY_LAST_ACTION], obs.get(ATTEND)
 
-    def prepare(self, entities: torch.Tensor, mask: torch.Tensor, last_action: torch.Tensor) -> _AttendInputs:
+    def forward(
+        self,
+        entities: torch.Tensor,
+        mask: torch.Tensor,
+        row_actions: torch.Tensor,
+        attend: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        return self.encode(self.prepare(entities, mask, row_actions, attend))
+
+    def prepare(
+        self,
+        entities: torch.Tensor,
+        mask: torch.Tensor,
+        row_actions: torch.Tensor,
+        attend: torch.Tensor | None = None,
+    ) -> _AttendInputs:
         """The weight-free part (the same for the live and the target network): which rows each
-        agent-step attends, their layout, and the packed row and own-row inputs."""
+        agent-step attends, their layout, and the packed row and own-row inputs.
+
+        ``attend [.., E]`` bool (REFIL's imagined views): the rows that are keys, the own row
+        included only where set (an agent-step may attend no row: its attention output is then
+        ``out_trans``'s bias, as the reference's all-masked softmax turned to 0); default: the
+        present rows and always the own row.
+        """
         lead, (e, f) = entities.shape[:-2], entities.shape[-2:]
         ent, msk = entities.reshape(-1, e, f), mask.reshape(-1, e)
-        attend = msk.clone()
-        # The own row always counts as present (also guards all-padding learner rows against NaN).
-        attend[:, 0] = True
+        if attend is None:
+            attend = msk.clone()
+            # The own row always counts as present (also guards all-padding learner rows against NaN).
+            attend[:, 0] = True
+        else:
+            attend = attend.reshape(-1, e) & msk
         # Only the rows an agent-step attends are encoded (in-domain MPEv2 Spread: 6 of 14 on
         # average), packed: ragged for the native kernel, else as _attend_layout says.
         start = None
-        kernel = _native_kernel(self.attn.embed_dim, ent.dtype, ent.device)
+        kernel = _native_kernel(self.embed_dim, ent.dtype, ent.device)
         if kernel is not None:
             order, blocks, ignore = None, [], None
             flat, start = _ragged_layout(attend)
         else:
             order, flat, blocks, ignore = _attend_layout(attend)
-        # Zero absent rows (a fill, not a product: junk, even inf/nan, in padding never leaks through).
-        absent = ~msk.reshape(-1).index_select(0, flat).unsqueeze(1)
-        rows = ent.reshape(-1, f).index_select(0, flat).masked_fill_(absent, 0.0)
-        own = ent[:, 0].masked_fill(~msk[:, :1], 0.0)
-        last_action = last_action.reshape(own.shape[0], -1)
-        k = self.relative
-        # The last k columns relative to the own row's as well (the own row's own: 0), and a
-        # constant-1 column that carries the first Linear's bias inside its matmul (no bias copy
-        # into, and no bias-gradient sum over, the [rows, K] output).
-        row_parts, own_parts = [rows], [own]
-        if k:
-            tail = own[:, -k:].index_select(0, torch.div(flat, e, rounding_mode="floor"))
-            row_parts.append((rows[:, -k:] - tail).masked_fill_(absent, 0.0))
-            own_parts.append(own.new_zeros(own.shape[0], k))
+
+        # Per row: features ++ one-hot of the row agent's last action (zero rows where absent: a
+        # fill, not a product, so junk, even inf/nan, in padding never leaks through) ++ a
+        # constant-1 column that carries fc1's bias inside its matmul (no bias copy into, and no
+        # bias-gradient sum over, the [rows, K] output).
+        def table(features: torch.Tensor, actions: torch.Tensor, absent: torch.Tensor) -> torch.Tensor:
+            one_hot = _row_action_one_hot(actions, self.n_actions, features.dtype)
+            x = torch.cat([features, one_hot], dim=-1).masked_fill_(absent.unsqueeze(-1), 0.0)
+            return torch.cat([x, x.new_ones(x.shape[0], 1)], dim=-1)
+
+        acts = row_actions.reshape(-1, e)
+        rows = table(
+            ent.reshape(-1, f).index_select(0, flat),
+            acts.reshape(-1).index_select(0, flat),
+            ~msk.reshape(-1).index_select(0, flat),
+        )
+        own = table(ent[:, 0], acts[:, 0], ~msk[:, 0])
         if order is not None:
             # Everything per agent-step is computed in the rows' (sorted) order, from the narrow
-            # inputs; only the output is put back (permuting [M, heads, d] queries and values
-            # instead cost ~2 ms each in an update).
-            own_parts = [o.index_select(0, order) for o in own_parts]
-            last_action = last_action.index_select(0, order)
-        rows = torch.cat([*row_parts, rows.new_ones(rows.shape[0], 1)], dim=-1)
-        own = torch.cat([*own_parts, own.new_ones(own.shape[0], 1)], dim=-1)
+            # inputs; only the output is put back.
+            own = own.index_select(0, order)
         inverse = None if order is None else _inverse(order)
-        return _AttendInputs(
-            lead, e, attend.numel(), inverse, flat, blocks, ignore, kernel, start, rows, own, last_action
-        )
+        return _AttendInputs(lead, e, attend.numel(), inverse, flat, blocks, ignore, kernel, start, rows, own)
 
     def encode(self, prepared: _AttendInputs) -> torch.Tensor:
         """The weighted part, on :meth:`prepare`'s output."""
         p = prepared
-        rows, own, last_action = p.rows, p.own, p.last_action
-        first = self.token[0]
         # Built [in + 1, K] contiguous, not as the transpose of a [K, in + 1] matrix: autograd gives
         # a weight gradient the layout of the weight, and as a transpose it is ``d_hidden^T @ rows``,
         # a [K, rows] x [rows, in + 1] product that MKL runs ~13x slower than ``rows^T @ d_hidden``
         # on an AVX2 CPU (measured 146 against 11 ms for 82,720 rows).
-        w_first = torch.cat([first.weight.T, first.bias.unsqueeze(0)], dim=0)
-        # The own row's hidden layer; its token (the second Linear of it) is never formed: that
-        # Linear is folded into the query projection and into fc (see _own_query_attention).
-        own_hidden = torch.relu(own @ w_first)
-        x, weights = self._own_query_attention(own_hidden, rows, w_first, p, last_action)
+        w_first = torch.cat([self.fc1.weight.T, self.fc1.bias.unsqueeze(0)], dim=0)
+        own_token = torch.relu(p.own @ w_first)
+        x, weights = self._own_query_attention(own_token, p.rows, w_first, p)
         if p.inverse is not None:
             x = x.index_select(0, p.inverse)
         if self.record_weights:
@@ -561,46 +611,28 @@ class _AttentionEncoder(nn.Module):
         return x.reshape(*p.lead, -1)
 
     def _own_query_attention(
-        self,
-        own_hidden: torch.Tensor,
-        rows: torch.Tensor,
-        w_first: torch.Tensor,
-        layout: _AttendInputs,
-        last_action: torch.Tensor,
+        self, own_token: torch.Tensor, rows: torch.Tensor, w_first: torch.Tensor, layout: _AttendInputs
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``relu(fc(concat(attn(own, tokens, tokens), own, last_action)))`` for the single query
-        ``own = W2 own_hidden + b2`` (the own token; ``own_hidden [M, K]``) over the tokens
-        ``token(row) = W2 hidden + b2`` of the attended rows, whose hidden layers are ``relu(rows @
-        w_first)`` (``rows [P, F + 1]`` with the bias column, packed as ``layout`` says, in the order
-        of ``own_hidden`` and ``last_action``; ``W2, b2``: the token MLP's second Linear); and the
-        rows' per-head weights ``[P, heads]`` (with the pure-torch path only when recording).
+        """``relu(fc2(out_trans(attention)))`` for the single query ``W_q own_token`` (``own_token [M,
+        K]``) over the tokens ``relu(rows @ w_first)`` of the attended rows (``rows [P, F + A + 1]``
+        with the bias column, packed as ``layout`` says, in the order of ``own_token``); and the rows'
+        per-head weights ``[P, heads]`` (with the pure-torch path only when recording).
 
-        Same parameters and result as ``nn.MultiheadAttention`` on the tokens, cheaper for one
-        query: no token, key or value is computed per row. The key projection and ``W2`` are
-        folded into the query (``q . W_k (W2 h + b2) = (q W_k W2) . h + q W_k b2``; the last term
-        and the key bias add the same score to every row and cancel in the softmax); the value
-        projection and ``W2`` are applied after the weighted sum of hidden layers (the weights sum
-        to 1, so ``W_v b2 + b_v`` passes as is). For learner batches ``W2`` is also folded into the
-        query projection, and the output projection and ``W2`` into ``fc``'s weights (linear maps
-        of the same vectors); acting batches apply those layers one by one.
+        The same result as projecting every token to keys and values, cheaper for one query: no key
+        or value is computed per row. The key projection is folded into the query (``q_h . W_k,h
+        token = (W_k,h^T q_h) . token``), the value projection applied after the weighted sum of
+        tokens (``sum_j w_j W_v,h token_j = W_v,h sum_j w_j token_j``); both are bias-free, as in
+        the reference. For learner batches ``out_trans`` is also folded into ``fc2`` (a linear map
+        of the same vector); acting batches apply the layers one by one.
         """
-        attn, fc, second = self.attn, self.fc, self.token[2]
-        m, hid = own_hidden.shape
-        heads = attn.num_heads
+        m, hid = own_token.shape
+        heads = self.n_heads
         d = hid // heads
-        w_q, w_k, w_v = attn.in_proj_weight.split(hid)
-        b_q, _, b_v = attn.in_proj_bias.split(hid)
-        # Folding W2 into the query and fc costs a few [K, K] products per call: it pays for learner
-        # batches, not for the few agent-steps of acting, which apply the layers one by one.
-        fold = m > ATTEND_MASKED_MAX
-        if fold:
-            q = torch.addmm(w_q @ second.bias + b_q, own_hidden, (w_q @ second.weight).T)
-        else:
-            own = second(own_hidden)
-            q = torch.addmm(b_q, own, w_q.T)
-        # [heads, d, K]: keys (with the score scale) and values of hidden layers.
-        w_k2 = (w_k @ second.weight).view(heads, d, -1) * (1.0 / math.sqrt(d))
-        w_v2 = (w_v @ second.weight).view(heads, d, -1)
+        w_q, w_k, w_v = self.in_trans.weight.split(hid)
+        q = own_token @ w_q.T  # [M, K]
+        # [heads, d, K]: keys (with the score scale) and values of tokens.
+        w_k2 = w_k.view(heads, d, hid) * (1.0 / math.sqrt(d))
+        w_v2 = w_v.view(heads, d, hid)
         if layout.kernel is not None:
             # The native kernel: the folded queries and the value projection as batched GEMMs (one
             # per head), everything per row in the kernel.
@@ -612,16 +644,12 @@ class _AttentionEncoder(nn.Module):
                 rows, w_first, q.view(m, heads, d), w_k2, w_v2, layout.blocks, layout.ignore, self.record_weights
             )
         values = values.reshape(m, hid)
-        b_v2 = w_v @ second.bias + b_v
-        if not fold:
-            att = attn.out_proj(values + b_v2)
-            return torch.relu(fc(torch.cat([att, own, last_action], dim=-1))), weights
-        # fc of the concatenation, as a sum of three products (no [M, 2K + A] copy).
-        f_att, f_own, f_act = fc.weight.split([hid, hid, fc.weight.shape[1] - 2 * hid], dim=1)
-        w_out = attn.out_proj.weight
-        b_fc = fc.bias + f_att @ (w_out @ b_v2 + attn.out_proj.bias) + f_own @ second.bias
-        x = torch.addmm(b_fc, values, (f_att @ w_out).T)
-        x.addmm_(own_hidden, (f_own @ second.weight).T).addmm_(last_action, f_act.T)
+        out, fc2 = self.out_trans, self.fc2
+        if m <= ATTEND_MASKED_MAX:
+            return torch.relu(fc2(out(values))), weights
+        # Folding out_trans into fc2 costs a [out, K] x [K, K] product per call: it pays for learner
+        # batches, not for the few agent-steps of acting.
+        x = torch.addmm(fc2.bias + fc2.weight @ out.bias, values, (fc2.weight @ out.weight).T)
         return torch.relu(x), weights
 
 
@@ -694,13 +722,22 @@ class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI
                     f"model_config['attn_embed_dim'] ({embed_dim}) must be divisible by model_config['n_heads'] "
                     f"({n_heads})"
                 )
-            relative = cfg.get("relative_features", 0)
-            if isinstance(relative, bool) or not isinstance(relative, int) or not 0 <= relative <= n_features:
+            if cfg.get(REMOVED_RELATIVE_FEATURES):
                 raise ValueError(
-                    f"model_config['relative_features'] must be an int in [0, {n_features}], got {relative!r}"
+                    f"model_config[{REMOVED_RELATIVE_FEATURES!r}]={cfg[REMOVED_RELATIVE_FEATURES]!r}: the attention "
+                    "encoder no longer has relative features (it is now the reference code's network, which has "
+                    "none); a checkpoint made with them cannot be loaded into it"
+                )
+            row_actions_shape = (
+                tuple(obs_space[Keys.ENTITY_LAST_ACTION].shape) if Keys.ENTITY_LAST_ACTION in obs_space.spaces else None
+            )
+            if row_actions_shape != (n_rows,):
+                raise ValueError(
+                    f"the attention backbone needs obs {Keys.ENTITY_LAST_ACTION!r} of shape ({n_rows},), got "
+                    f"{row_actions_shape}"
                 )
             self.mlp_rows = None
-            encoder = _AttentionEncoder(n_features, n_actions, embed_dim, rnn_input_dim, n_heads, relative)
+            encoder = _AttentionEncoder(n_features, n_actions, embed_dim, rnn_input_dim, n_heads)
 
         #: The sub-networks: encoder (per step, batched over T), GRU cell, Q head.
         self.nets = nn.ModuleDict(
@@ -719,14 +756,12 @@ class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI
     # ------------------------------------------------------------------ core unroll
     def _unroll(self, nets: nn.ModuleDict, batch: Mapping[str, Any]) -> dict[str, Any]:
         obs = batch[Columns.OBS]
-        entities = obs[Keys.ENTITIES].float()
-        mask = obs[Keys.ENTITY_MASK] != 0
-        last_action = obs[Keys.LAST_ACTION].float()
+        entities = obs[Keys.ENTITIES]
         if entities.dim() != 4:
             raise ValueError(f"obs {Keys.ENTITIES!r} must be [B, T, E, F], got shape {tuple(entities.shape)}")
         b, t = entities.shape[:2]
 
-        x = nets["encoder"](entities, mask, last_action)  # [B, T, H], all steps at once
+        x = nets["encoder"](*nets["encoder"].inputs(obs))  # [B, T, H], all steps at once
         h0 = torch.zeros(b, self.hidden_dim, dtype=x.dtype, device=x.device)
         state_in = batch.get(Columns.STATE_IN)
         h = h0 if not state_in else state_in[HIDDEN_STATE].to(dtype=x.dtype, device=x.device)
@@ -746,17 +781,12 @@ class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI
         q = nets["head"](torch.stack(hs, dim=1))  # [B, T, A]
         return {QF_PREDS: q, Columns.STATE_OUT: {HIDDEN_STATE: h}}
 
-    @staticmethod
-    def _encoder_inputs(obs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``(entities, mask, last_action)`` of packed obs rows, as the encoders take them."""
-        return obs[Keys.ENTITIES].float(), obs[Keys.ENTITY_MASK] != 0, obs[Keys.LAST_ACTION].float()
-
     def _unroll_packed(
         self, nets: nn.ModuleDict, obs: Mapping[str, torch.Tensor], batch_sizes: Sequence[int], *, copies: int = 1
     ) -> torch.Tensor:
         """``[copies, M, A]`` Q-values; obs rows ``[copies * M, ...]`` are ``copies`` stacked packed batches
         of the same sequences (REFIL's imagined passes), unrolled side by side through one GRU."""
-        x = nets["encoder"](*self._encoder_inputs(obs))
+        x = nets["encoder"](*nets["encoder"].inputs(obs))
         m = sum(batch_sizes)
         if x.shape[0] != copies * m:
             raise ValueError(f"packed obs have {x.shape[0]} rows, {copies} x batch_sizes sum to {copies * m}")
@@ -807,7 +837,7 @@ class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI
         """
         target = self._require_targets()
         # The encoders' weight-free part (row selection, packing, layout) once for both networks.
-        prepared = self.nets["encoder"].prepare(*self._encoder_inputs(obs))
+        prepared = self.nets["encoder"].prepare(*self.nets["encoder"].inputs(obs))
         x = self.nets["encoder"].encode(prepared)
         with torch.no_grad():
             x_target = target["encoder"].encode(prepared)
@@ -831,10 +861,13 @@ class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI
             raise ValueError(f"imagined Q-values need the attention backbone, this module has {self.backbone!r}")
         mask = obs[Keys.ENTITY_MASK] != 0
         in_mask, out_mask = imagined_masks(mask, in_group)
+        full = mask.clone()
+        full[:, 0] = True  # the full view: as compute_q_values_packed
         stacked = {
-            Keys.ENTITIES: obs[Keys.ENTITIES].repeat(3, *[1] * (obs[Keys.ENTITIES].dim() - 1)),
-            Keys.ENTITY_MASK: torch.cat([mask, in_mask, out_mask]),
-            Keys.LAST_ACTION: obs[Keys.LAST_ACTION].repeat(3, 1),
+            Keys.ENTITIES: obs[Keys.ENTITIES].repeat(3, 1, 1),
+            Keys.ENTITY_MASK: obs[Keys.ENTITY_MASK].repeat(3, 1),
+            Keys.ENTITY_LAST_ACTION: obs[Keys.ENTITY_LAST_ACTION].repeat(3, 1),
+            ATTEND: torch.cat([full, in_mask, out_mask]),
         }
         q, q_in, q_out = self._unroll_packed(self.nets, stacked, batch_sizes, copies=3)
         return {QF_PREDS: q, QF_PREDS_IN: q_in, QF_PREDS_OUT: q_out}

@@ -6,6 +6,18 @@
   so ``q_tot`` is monotonic in every agent's Q. The final layer is never normalised: the ELU
   hidden layer is bounded below by -1, so convex final weights could not reach the large
   negative team returns of MPEv2 (measured: Q_tot stuck near V(s), the policy degrading).
+- :class:`FlexQMixer` (``"flex_qmix"``, the attention backbone's default): the reference code's
+  attention-hypernetwork mixer (``flickerfusion305/FlickerFusion``, ``src/modules/mixers/flex_qmix.py``).
+  Its input is the state's entity rows (:func:`entity_state`: agent slots first, every row ++ the
+  one-hot of its ``state_last_action``), not the flat state. Each of ``w1``, ``b1``, ``w_final``
+  and ``V`` is an :class:`AttentionHyperNet`: ``relu(Linear(D, hypernet_embed))`` per row, one
+  multi-head attention layer with the agent rows as queries over the present rows (absent agents'
+  outputs zeroed), ``Linear(hypernet_embed, embed)``. ``w1 [n, embed]`` is that per agent;
+  ``b1``, ``w_final`` its sum over the agents divided by the ``N`` slots (the reference's mean
+  over every slot, absent ones zero), ``V`` the same mean also over the embedding. With
+  ``"softmax"`` (the reference's ``softmax_mixing_weights``) ``w1`` is a softmax over the
+  embedding for every agent and ``w_final`` a softmax over the embedding (so ``q_tot`` is a convex
+  combination of ELUs plus ``V``); with ``"abs"``, ``|w|``. ``q_tot = ELU(q @ w1 + b1) @ w_final + V``.
 - :class:`VDNMixer`: ``q_tot = sum of the present agents' Q`` (no parameters).
 - :func:`state_features`: the masked, flattened global state ``[.., E * F]`` fed to a mixer.
 - :class:`MixerModule`: a ``TorchRLModule`` wrapping one of the mixers plus a target copy. It
@@ -13,22 +25,29 @@
   runners never build it), so its ``_forward*`` methods are not implemented; the learner calls
   :meth:`MixerModule.mix` / :meth:`MixerModule.mix_target`.
 
-REFIL's imagined mixing (:meth:`MixerModule.mix_imagined`, the ``group_states`` /
-``agent_group`` arguments of :meth:`QMixer.forward`): the ``2N`` inputs are every agent's in-group
-and out-group Q; agent ``i``'s rows of ``w1`` come from the hypernetwork applied to the state
-restricted to its own group's entities (in-group Q) and to the other group's (out-group Q), the
-bias, final weights and ``V`` from the full state; ``"softmax"`` normalises ``w1`` over all ``2N``
-present inputs. No parameter is added: the same hypernetworks mix both.
+REFIL's imagined mixing (:meth:`MixerModule.mix_imagined`): the ``2N`` inputs are every agent's
+in-group and out-group Q. :class:`FlexQMixer` (``group_masks``, as the reference's imagined path):
+agent ``i``'s in-group row of ``w1`` attends only the entities of its own group, its out-group row
+only those of the other group (entities of neither group, those absent at the episode's first
+step, in neither), ``b1``, ``w_final`` and ``V`` are the full state's. :class:`QMixer`
+(``group_states`` / ``agent_group``): agent ``i``'s rows of ``w1`` come from the hypernetwork
+applied to the state restricted to its own group's entities (in-group Q) and to the other group's
+(out-group Q), the bias, final weights and ``V`` from the full state; ``"softmax"`` normalises
+``w1`` over all ``2N`` present inputs. No parameter is added: the same hypernetworks mix both.
 
 Absent agents contribute nothing: their Q is zeroed, and (QMIX) their rows of the first mixing
-matrix are zeroed, so changing an absent agent's Q never changes ``q_tot``. Steps in which no
+matrix are zeroed, so changing an absent agent's Q never changes ``q_tot`` (FlexQMixer: their
+hypernetwork rows are zeroed before the means). Steps in which no
 agent is present give a finite ``q_tot`` (the learner's loss masks them out anyway).
 
 ``MixerModule`` ``model_config`` keys
 -------------------------------------
-- ``mixer``: ``"qmix"`` (default) or ``"vdn"``.
-- ``n_agents``: int > 0, agent slots ``N`` (required for ``"qmix"``).
+- ``mixer``: ``"qmix"`` (default), ``"flex_qmix"`` or ``"vdn"``.
+- ``n_agents``: int > 0, agent slots ``N`` (required for ``"qmix"`` and ``"flex_qmix"``; for
+  ``"flex_qmix"`` also the rows of the state's agent block).
 - ``state_dim``: int > 0, ``S`` = ``E * F`` of :func:`state_features` (required for ``"qmix"``).
+- ``n_features``, ``n_actions``: ints > 0, ``F`` and ``A`` (required for ``"flex_qmix"``).
+- ``n_heads``: int > 0, attention heads of ``"flex_qmix"``'s hypernetworks (default 4).
 - ``mixing_embed_dim``: int > 0 (default 32).
 - ``hypernet_embed_dim``: int > 0 (default 128).
 - ``hypernet_activation``: ``"abs"`` (default) or ``"softmax"``.
@@ -44,6 +63,7 @@ the mixer's parameters together (or skip modules whose ``parameters()`` is empty
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -56,16 +76,23 @@ from ray.rllib.utils.typing import NetworkType
 from torch import nn
 
 __all__ = [
+    "FLEX_QMIX",
     "HYPERNET_ACTIVATIONS",
     "MIXERS",
+    "AttentionHyperNet",
+    "FlexQMixer",
     "MixerModule",
+    "MixerState",
     "QMixer",
     "VDNMixer",
+    "entity_state",
     "state_features",
 ]
 
 #: Allowed ``MixerModule`` ``model_config["mixer"]`` values.
-MIXERS = ("qmix", "vdn")
+MIXERS = ("qmix", "vdn", "flex_qmix")
+#: The attention-hypernetwork mixer (:class:`FlexQMixer`), the attention backbone's default.
+FLEX_QMIX = "flex_qmix"
 #: Allowed hypernetwork weight activations.
 HYPERNET_ACTIVATIONS = ("abs", "softmax")
 
@@ -208,6 +235,200 @@ class QMixer(nn.Module):
         return w1.reshape(*state.shape[:-1], n, self.embed_dim)
 
 
+class MixerState:
+    """The attention mixer's state input: ``rows [.., R, D]`` (the first ``n`` rows the agent slots in
+    slot order, then the other entities; ``D = F + A``: features ++ last-action one-hot) and
+    ``mask [.., R]`` bool (the row holds a present entity). Indexing applies to the leading axes
+    of both (``state[:, :-1]``), as on the flat state tensor of :class:`QMixer`."""
+
+    __slots__ = ("mask", "rows")
+
+    def __init__(self, rows: torch.Tensor, mask: torch.Tensor) -> None:
+        if rows.shape[:-1] != mask.shape:
+            raise ValueError(f"rows {tuple(rows.shape)} and mask {tuple(mask.shape)} must share their leading axes")
+        self.rows, self.mask = rows, mask
+
+    def __getitem__(self, index: Any) -> MixerState:
+        return MixerState(self.rows[index], self.mask[index])
+
+    @property
+    def shape(self) -> torch.Size:
+        """The leading axes."""
+        return self.mask.shape[:-1]
+
+
+def entity_state(
+    state: torch.Tensor,
+    state_mask: torch.Tensor,
+    state_last_action: torch.Tensor,
+    agent_present: torch.Tensor,
+    *,
+    n_actions: int,
+    n_agent_rows: int,
+) -> MixerState:
+    """:class:`FlexQMixer`'s input from the contract's state: ``state [.., E, F]``, ``state_mask
+    [.., E]``, ``state_last_action [.., E]`` (-1: none), ``agent_present [.., n]`` bool (agent slot
+    ``k`` observes the step); the first ``n_agent_rows`` state rows are the agent block, which holds
+    the observing agents in slot order.
+
+    Returns ``n`` agent rows (row ``k``: agent slot ``k``'s state row, zero and masked where the slot
+    is absent) and then the ``E - n_agent_rows`` other rows, each row ++ the one-hot of its
+    ``state_last_action`` (zeros for -1; absent rows all zero), as the reference code's mixer
+    entities (``q_learner._get_mixer_ins``: agents first, their last actions appended).
+    """
+    present = state_mask != 0
+    one_hot = (state_last_action.long().unsqueeze(-1) == torch.arange(n_actions, device=state.device)).to(state.dtype)
+    rows = torch.cat([state, one_hot], dim=-1).masked_fill(~present.unsqueeze(-1), 0.0)
+    agent_present = agent_present.bool()
+    # Agent slot k sits in the agent block's row (number of observing slots before k).
+    rank = (agent_present.long().cumsum(-1) - 1).clamp(min=0, max=n_agent_rows - 1)
+    agents = rows[..., :n_agent_rows, :].gather(-2, rank.unsqueeze(-1).expand(*rank.shape, rows.shape[-1]))
+    agent_mask = agent_present & present[..., :n_agent_rows].gather(-1, rank)
+    agents = agents.masked_fill(~agent_mask.unsqueeze(-1), 0.0)
+    return MixerState(
+        torch.cat([agents, rows[..., n_agent_rows:, :]], dim=-2),
+        torch.cat([agent_mask, present[..., n_agent_rows:]], dim=-1),
+    )
+
+
+class AttentionHyperNet(nn.Module):
+    """One hypernetwork of :class:`FlexQMixer`, the reference code's ``AttentionHyperNet``
+    (``flickerfusion305/FlickerFusion``, ``src/modules/mixers/flex_qmix.py``): ``relu(fc1(row))``
+    per entity row; one multi-head attention layer whose queries are the agent rows (bias-free
+    ``in_trans`` to ``[q; k; v]``, scaled dot product over the attended rows, an all-masked softmax
+    as 0, ``out_trans`` with bias, absent agents' outputs zeroed); ``fc2`` to ``out_dim``, absent
+    agents' rows zeroed. Returns ``[.., n, out_dim]``.
+    """
+
+    def __init__(self, in_dim: int, embed_dim: int, out_dim: int, n_heads: int) -> None:
+        super().__init__()
+        if embed_dim % n_heads:
+            raise ValueError(f"hypernet_embed ({embed_dim}) must be divisible by n_heads ({n_heads})")
+        self.n_heads = n_heads
+        self.fc1 = nn.Linear(in_dim, embed_dim)
+        self.in_trans = nn.Linear(embed_dim, 3 * embed_dim, bias=False)
+        self.out_trans = nn.Linear(embed_dim, embed_dim)
+        self.fc2 = nn.Linear(embed_dim, out_dim)
+
+    def forward(self, state: MixerState, n: int, attend: torch.Tensor | None = None) -> torch.Tensor:
+        """``state`` rows ``[.., R, D]``, the first ``n`` the agents (queries); ``attend [.., n, R]``
+        bool: which rows each agent attends (default: every present row, for present agents)."""
+        rows, mask = state.rows, state.mask
+        agents = mask[..., :n]
+        tokens = torch.relu(self.fc1(rows))
+        k = tokens.shape[-1]
+        heads, d = self.n_heads, k // self.n_heads
+        w_q, w_k, w_v = self.in_trans.weight.split(k)
+        lead = tokens.shape[:-2]
+        q = (tokens[..., :n, :] @ w_q.T).reshape(*lead, n, heads, d)
+        key = (tokens @ w_k.T).reshape(*lead, -1, heads, d)
+        value = (tokens @ w_v.T).reshape(*lead, -1, heads, d)
+        scores = torch.einsum("...ihd,...jhd->...hij", q, key) * (1.0 / math.sqrt(d))  # [.., heads, n, R]
+        allowed = agents.unsqueeze(-1) & mask.unsqueeze(-2)  # [.., n, R]
+        if attend is not None:
+            allowed = allowed & attend
+        scores = scores.masked_fill(~allowed.unsqueeze(-3), float("-inf"))
+        weights = torch.softmax(scores, dim=-1).nan_to_num(0.0)  # an all-masked row: 0, as the reference
+        out = torch.einsum("...hij,...jhd->...ihd", weights, value).reshape(*lead, n, k)
+        keep = agents.unsqueeze(-1)
+        out = self.out_trans(out).masked_fill(~keep, 0.0)
+        return self.fc2(out).masked_fill(~keep, 0.0)
+
+
+class FlexQMixer(nn.Module):
+    """The reference code's attention-hypernetwork QMIX mixer (``FlexQMixer``; see the module
+    docstring): ``w1 [n, embed]``, ``b1``, ``w_final [embed]`` and ``V`` from four
+    :class:`AttentionHyperNet` over the entity rows (:func:`entity_state`); ``b1``, ``w_final``
+    and ``V`` average over the ``N`` agent slots (absent slots count as zeros), ``V`` also over
+    the embedding.
+
+    Args:
+        n_agents: agent slots ``N`` (the mean's divisor).
+        entity_dim: ``D`` = state features + actions.
+        embed_dim: mixing embedding width (reference ``mixing_embed_dim``).
+        hypernet_embed: width of the hypernetworks' tokens and attention (reference ``hypernet_embed``).
+        n_heads: attention heads of the hypernetworks (reference ``attn_n_heads``).
+        activation: ``"softmax"`` (reference ``softmax_mixing_weights: True``: ``w1`` a softmax over
+            the embedding per agent, ``w_final`` over the embedding) or ``"abs"`` (``|w|``).
+    """
+
+    def __init__(
+        self,
+        n_agents: int,
+        entity_dim: int,
+        *,
+        embed_dim: int = 32,
+        hypernet_embed: int = 128,
+        n_heads: int = 4,
+        activation: str = "softmax",
+    ) -> None:
+        super().__init__()
+        if activation not in HYPERNET_ACTIVATIONS:
+            raise ValueError(f"activation must be one of {HYPERNET_ACTIVATIONS}, got {activation!r}")
+        for name, value in (
+            ("n_agents", n_agents),
+            ("entity_dim", entity_dim),
+            ("embed_dim", embed_dim),
+            ("hypernet_embed", hypernet_embed),
+            ("n_heads", n_heads),
+        ):
+            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+                raise ValueError(f"{name} must be an int > 0, got {value!r}")
+        self.n_agents = n_agents
+        self.embed_dim = embed_dim
+        self.activation = activation
+        self.hyper_w_1 = AttentionHyperNet(entity_dim, hypernet_embed, embed_dim, n_heads)
+        self.hyper_w_final = AttentionHyperNet(entity_dim, hypernet_embed, embed_dim, n_heads)
+        self.hyper_b_1 = AttentionHyperNet(entity_dim, hypernet_embed, embed_dim, n_heads)
+        self.V = AttentionHyperNet(entity_dim, hypernet_embed, embed_dim, n_heads)
+
+    def _weights(self, w: torch.Tensor) -> torch.Tensor:
+        return torch.softmax(w, dim=-1) if self.activation == "softmax" else w.abs()
+
+    def forward(
+        self,
+        q: torch.Tensor,
+        state: MixerState,
+        agent_mask: torch.Tensor | None = None,
+        *,
+        group_masks: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
+        """``q [B, T, n]``, ``state`` (:func:`entity_state`, ``n`` agent rows), ``agent_mask [B, T,
+        n]`` bool (the agents whose Q counts; the others' Q is zeroed) ``-> q_tot [B, T]``.
+
+        REFIL's imagined mixing (``group_masks = (in_attend, out_attend)``, each ``[B, T, n, R]``
+        bool: the rows agent ``i``'s in-group / out-group ``w1`` row attends): ``q [B, T, 2n]`` holds
+        the in-group Qs, then the out-group Qs; ``b1``, ``w_final`` and ``V`` come from the full
+        state, as the reference's imagined path.
+        """
+        n = q.shape[-1] if group_masks is None else q.shape[-1] // 2
+        if not 1 <= n <= self.n_agents or (group_masks is not None and q.shape[-1] != 2 * n):
+            raise ValueError(f"q has {q.shape[-1]} agents, the mixer was built for {self.n_agents}")
+        present = _present(q[..., :n], agent_mask)
+        if group_masks is not None:
+            present = torch.cat([present, present], dim=-1)
+        q = torch.where(present, q, torch.zeros_like(q))
+        w1, b1, w_final, v = self.mixing_weights(state, n, group_masks=group_masks)
+        hidden = nn.functional.elu((q.unsqueeze(-1) * w1).sum(-2) + b1)
+        return (hidden * w_final).sum(-1) + v
+
+    def mixing_weights(
+        self, state: MixerState, n: int, *, group_masks: tuple[torch.Tensor, torch.Tensor] | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(w1 [.., n or 2n, embed], b1 [.., embed], w_final [.., embed], V [..])`` of :meth:`forward`
+        (``w1`` and ``w_final`` after the activation) for ``n`` agent rows."""
+        if state.mask.shape[-1] < n:
+            raise ValueError(f"state has {state.mask.shape[-1]} rows, fewer than the {n} agents")
+        if group_masks is None:
+            w1 = self.hyper_w_1(state, n)
+        else:
+            w1 = torch.cat([self.hyper_w_1(state, n, attend) for attend in group_masks], dim=-2)
+        b1 = self.hyper_b_1(state, n).sum(-2) / self.n_agents  # the mean over N slots (absent: 0)
+        w_final = self.hyper_w_final(state, n).sum(-2) / self.n_agents
+        v = self.V(state, n).sum((-2, -1)) / (self.n_agents * self.embed_dim)
+        return self._weights(w1), b1, self._weights(w_final), v
+
+
 def _cfg_int(cfg: Mapping[str, Any], key: str, default: int | None) -> int:
     value = cfg.get(key, default)
     if value is None:
@@ -218,7 +439,8 @@ def _cfg_int(cfg: Mapping[str, Any], key: str, default: int | None) -> int:
 
 
 class MixerModule(TorchRLModule, TargetNetworkAPI):
-    """Learner-only RLModule holding a :class:`QMixer` or :class:`VDNMixer` and its target copy.
+    """Learner-only RLModule holding a :class:`QMixer`, :class:`FlexQMixer` or :class:`VDNMixer` and
+    its target copy.
 
     The observation/action spaces it is built with are not used (pass the agent's). Call
     :meth:`make_target_networks` once after the optimizers are built (the Learner does).
@@ -236,7 +458,18 @@ class MixerModule(TorchRLModule, TargetNetworkAPI):
                 f"model_config['hypernet_activation'] must be one of {HYPERNET_ACTIVATIONS}, got {activation!r}"
             )
         self.kind: str = kind
-        if kind == "qmix":
+        if kind == FLEX_QMIX:
+            n_agents = _cfg_int(cfg, "n_agents", None)
+            self.n_actions: int = _cfg_int(cfg, "n_actions", None)
+            self.mixer = FlexQMixer(
+                n_agents,
+                _cfg_int(cfg, "n_features", None) + self.n_actions,
+                embed_dim=_cfg_int(cfg, "mixing_embed_dim", 32),
+                hypernet_embed=_cfg_int(cfg, "hypernet_embed_dim", 128),
+                n_heads=_cfg_int(cfg, "n_heads", 4),
+                activation=activation,
+            )
+        elif kind == "qmix":
             self.mixer: nn.Module = QMixer(
                 _cfg_int(cfg, "n_agents", None),
                 _cfg_int(cfg, "state_dim", None),
@@ -255,29 +488,101 @@ class MixerModule(TorchRLModule, TargetNetworkAPI):
         """False for VDN: do not hand this module alone to a torch optimizer (it would raise)."""
         return any(True for _ in self.mixer.parameters())
 
-    def mix(self, q: torch.Tensor, state: torch.Tensor, agent_mask: torch.Tensor | None = None) -> torch.Tensor:
-        """``q [B, T, N]``, ``state [B, T, S]``, ``agent_mask [B, T, N]`` bool -> ``q_tot [B, T]``."""
+    def state_input(
+        self,
+        state: torch.Tensor,
+        state_mask: torch.Tensor,
+        state_last_action: torch.Tensor,
+        agent_present: torch.Tensor,
+    ) -> torch.Tensor | MixerState:
+        """The mixer's state input ``[B, T, ...]`` from the contract's ``state [B, T, E, F]``,
+        ``state_mask``, ``state_last_action [B, T, E]`` and ``agent_present [B, T, n]`` (slot ``k``
+        observes the step): :func:`state_features` for QMIX and VDN (which never read the last
+        actions), :func:`entity_state` for ``"flex_qmix"``. Index it on the leading axes."""
+        if self.kind != FLEX_QMIX:
+            return state_features(state, state_mask)
+        return entity_state(
+            state,
+            state_mask,
+            state_last_action,
+            agent_present,
+            n_actions=self.n_actions,
+            n_agent_rows=self.mixer.n_agents,
+        )
+
+    def imagined_groups(
+        self,
+        group: torch.Tensor,
+        agent_group: torch.Tensor,
+        state: torch.Tensor,
+        state_mask: torch.Tensor,
+        n: int,
+    ) -> dict[str, Any]:
+        """The group arguments of :meth:`mix_imagined` for REFIL's groups.
+
+        ``group [B, E]`` int (every state slot's group: 0 A, 1 B, -1 neither, i.e. absent at the
+        episode's first step; :func:`rllib_ff.qmix.refil.slot_groups`), ``agent_group [B, T, n]``
+        bool (the agent is in group A), ``state [B, T, E, F]`` / ``state_mask [B, T, E]`` (the
+        steps mixed), ``n`` agent slots. ``"flex_qmix"``: ``group_masks``, the rows (agent slots,
+        then the other entities, as :func:`entity_state`) that agent ``i``'s in-group ``w1`` row
+        attends (same group as ``i``) and its out-group row attends (the other group), never a row
+        or an agent of neither group (the reference's ``Wattnmask_noobs`` / ``Iattnmask_noobs``).
+        ``"qmix"``: ``group_states`` (the state restricted to each group's entities, neither group's
+        left out) and ``agent_group``. VDN: none.
+        """
+        if self.kind == "vdn":
+            return {}
+        group = group.long()
+        if self.kind == FLEX_QMIX:
+            n_agents = self.mixer.n_agents
+            rows = torch.cat([group[:, :n], group[:, n_agents:]], dim=-1)  # [B, R]
+            own = group[:, :n, None]
+            valid = (own >= 0) & (rows[:, None, :] >= 0)
+            same = own == rows[:, None, :]
+            return {"group_masks": ((valid & same)[:, None], (valid & ~same)[:, None])}  # [B, 1, n, R]
+        present = state_mask != 0
+        in_a, in_b = (group == 0)[:, None, :], (group == 1)[:, None, :]
+        return {
+            "group_states": (state_features(state, present & in_a), state_features(state, present & in_b)),
+            "agent_group": agent_group.bool(),
+        }
+
+    def mix(
+        self, q: torch.Tensor, state: torch.Tensor | MixerState, agent_mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """``q [B, T, N]``, ``state`` (:meth:`state_input`), ``agent_mask [B, T, N]`` bool -> ``q_tot [B, T]``."""
         return self.mixer(q, state, agent_mask)
 
     def mix_imagined(
         self,
         q_in: torch.Tensor,
         q_out: torch.Tensor,
-        state: torch.Tensor,
+        state: torch.Tensor | MixerState,
         agent_mask: torch.Tensor | None,
         *,
-        group_states: tuple[torch.Tensor, torch.Tensor],
-        agent_group: torch.Tensor,
+        group_states: tuple[torch.Tensor, torch.Tensor] | None = None,
+        agent_group: torch.Tensor | None = None,
+        group_masks: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """REFIL's imagined ``q_tot [B, T]`` from the in-group and out-group Qs ``[B, T, N]`` (see
-        :meth:`QMixer.forward`; VDN sums both over the present agents)."""
+        :meth:`QMixer.forward`, which takes ``group_states`` and ``agent_group``, and
+        :meth:`FlexQMixer.forward`, which takes ``group_masks``; VDN sums both over the present
+        agents)."""
         q = torch.cat([q_in, q_out], dim=-1)
         if self.kind == "vdn":
             mask = None if agent_mask is None else torch.cat([agent_mask, agent_mask], dim=-1)
             return self.mixer(q, state, mask)
+        if self.kind == FLEX_QMIX:
+            if group_masks is None:
+                raise ValueError("the flex_qmix mixer's imagined mixing needs group_masks")
+            return self.mixer(q, state, agent_mask, group_masks=group_masks)
+        if group_states is None or agent_group is None:
+            raise ValueError("the qmix mixer's imagined mixing needs group_states and agent_group")
         return self.mixer(q, state, agent_mask, group_states=group_states, agent_group=agent_group)
 
-    def mix_target(self, q: torch.Tensor, state: torch.Tensor, agent_mask: torch.Tensor | None = None) -> torch.Tensor:
+    def mix_target(
+        self, q: torch.Tensor, state: torch.Tensor | MixerState, agent_mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Like :meth:`mix` with the target mixer (no gradient)."""
         target = self._require_target()
         with torch.no_grad():

@@ -39,7 +39,11 @@ pymarl runner marks the time-limit step terminal, since MPEv2's envs report no
 treatment of a time limit that is not part of the task); agent widths
 ``rnn_input_dim`` (fc before the GRU) and ``rnn_hidden_dim`` (GRU), attention embed 128 with 4
 heads; mixer embed 32, hypernet embed 128. ``tune_configs/defaults/`` holds the per-(env, method)
-values.
+values. The mixer follows the backbone unless set (``mixer=None``): QMIX-MLP the MLP-hypernetwork
+``"qmix"``, QMIX-Attention (and REFIL) the reference's attention-hypernetwork ``"flex_qmix"``
+(:class:`rllib_ff.modules.FlexQMixer`); its weight activation follows the mixer unless set
+(``hypernet_activation=None``): ``"softmax"`` for ``"flex_qmix"`` (the reference's attention
+configs' ``softmax_mixing_weights``), ``"abs"`` otherwise.
 
 REFIL (Iqbal et al. 2021; ``refil_lambda``, attention backbone only, default None = off): every
 update also computes each agent's Q with attention restricted to a random group of entities and
@@ -65,6 +69,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Mapping, Sequence
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -97,7 +102,7 @@ from rllib_ff.connectors.unbatch import UnbatchToIndividualItems
 from rllib_ff.contract import EnvInfo, check_spaces, evaluation_env_config, inspect_env, make_env
 from rllib_ff.env_runner import FreshEpisodeEnvRunner, root_entropy, sync_reset_seeds
 from rllib_ff.flicker_fusion import MODEL_CONFIG_KEY, SETTINGS, FlickerFusionSpec
-from rllib_ff.modules import MixerModule, QMIXAgentModule
+from rllib_ff.modules import FLEX_QMIX, MixerModule, QMIXAgentModule
 from rllib_ff.modules.absent_agents import ABSENT_AGENTS
 from rllib_ff.modules.absent_agents import MODEL_CONFIG_KEY as ABSENT_AGENTS_KEY
 from rllib_ff.qmix.constants import (
@@ -123,6 +128,11 @@ from rllib_ff.qmix.refil import LAMBDA_RANGE as REFIL_LAMBDA_RANGE
 from rllib_ff.qmix.replay import EpisodeReplayBuffer
 from rllib_ff.rollout import RecurrentModulePolicy, run_episodes
 
+#: The mixer of each backbone when ``QMIXConfig.mixer`` is None: the reference code's (its
+#: ``qmix.yaml`` and ``qmix_atten.yaml`` / ``refil.yaml``).
+BACKBONE_MIXERS: Mapping[str, str] = MappingProxyType({"mlp": "qmix", "attention": FLEX_QMIX})
+#: The mixing-weight activation of a mixer when ``QMIXConfig.hypernet_activation`` is None (others: "abs").
+MIXER_ACTIVATIONS: Mapping[str, str] = MappingProxyType({FLEX_QMIX: "softmax"})
 #: FlickerFusion evaluation rules: the paper's domain-aware dropout and its "without DA" ablation.
 FF_MODES = MODES
 #: FlickerFusion training draws: per episode (the reference code) and per step (the paper's text).
@@ -193,11 +203,10 @@ class QMIXConfig(AlgorithmConfig):
         self.rnn_hidden_dim = 64  # GRU state width
         self.attn_embed_dim = 128  # attention: token / attention width
         self.n_heads = 4
-        self.relative_features = 0  # attention: trailing feature columns also given relative to self
-        self.mixer = "qmix"
+        self.mixer: str | None = None  # None: the backbone's (BACKBONE_MIXERS)
         self.mixing_embed_dim = 32
         self.hypernet_embed_dim = 128
-        self.hypernet_activation = "abs"
+        self.hypernet_activation: str | None = None  # None: the mixer's (MIXER_ACTIVATIONS)
         self.n_train: Mapping[str, int] | Sequence[int] | None = None
         # REFIL (attention only): weight of the imagined TD loss; None = off (plain QMIX).
         self.refil_lambda: float | None = None
@@ -240,7 +249,6 @@ class QMIXConfig(AlgorithmConfig):
         rnn_hidden_dim: int | None = NotProvided,
         attn_embed_dim: int | None = NotProvided,
         n_heads: int | None = NotProvided,
-        relative_features: int | None = NotProvided,
         mixer: str | None = NotProvided,
         mixing_embed_dim: int | None = NotProvided,
         hypernet_embed_dim: int | None = NotProvided,
@@ -423,7 +431,7 @@ class QMIXConfig(AlgorithmConfig):
                 f"QMIXConfig.reward_standardization={self.reward_standardization!r} is not allowed; "
                 "allowed: [True, False]"
             )
-        choice("mixer", MIXERS)
+        choice("mixer", (None, *MIXERS))
         choice("absent_agents", ABSENT_AGENTS)
         if self.absent_agents == "reference" and (self.backbone != "mlp" or self.refil_lambda is not None):
             raise ValueError(
@@ -432,7 +440,7 @@ class QMIXConfig(AlgorithmConfig):
                 "attention: 'masked' (the reference's attention agent masks absent agents too)"
             )
         choice("grad_clip_by", GRAD_CLIP_BY)
-        choice("hypernet_activation", HYPERNET_ACTIVATIONS)
+        choice("hypernet_activation", (None, *HYPERNET_ACTIVATIONS))
         for field in (
             "rnn_input_dim",
             "rnn_hidden_dim",
@@ -555,7 +563,6 @@ class QMIXConfig(AlgorithmConfig):
             "rnn_hidden_dim": self.rnn_hidden_dim,
             "attn_embed_dim": self.attn_embed_dim,
             "n_heads": self.n_heads,
-            "relative_features": self.relative_features,
             "type_caps": list(info.type_caps),
             "n_train": list(info.n_train),
             "mlp_rows": list(info.type_caps) if spec is None else list(spec.mlp_rows),
@@ -563,15 +570,37 @@ class QMIXConfig(AlgorithmConfig):
             ABSENT_AGENTS_KEY: self.absent_agents,
         }
 
+    @property
+    def resolved_mixer(self) -> str:
+        """The mixer: ``mixer``, or when None the backbone's (:data:`BACKBONE_MIXERS`)."""
+        return self.mixer if self.mixer is not None else BACKBONE_MIXERS[self.backbone]
+
+    @property
+    def resolved_hypernet_activation(self) -> str:
+        """The mixing-weight activation: ``hypernet_activation``, or when None the mixer's
+        (:data:`MIXER_ACTIVATIONS`)."""
+        if self.hypernet_activation is not None:
+            return self.hypernet_activation
+        return MIXER_ACTIVATIONS.get(self.resolved_mixer, HYPERNET_ACTIVATIONS[0])
+
     def mixer_model_config(self) -> dict[str, Any]:
         info = self.env_info()
+        mixer = self.resolved_mixer
+        if mixer == FLEX_QMIX and info.type_caps[0] != info.n_agents:
+            raise ValueError(
+                f"QMIXConfig.mixer='{FLEX_QMIX}' needs the state's agent block (type 0: {info.type_caps[0]} rows) "
+                f"to have one row per agent id ({info.n_agents})"
+            )
         return {
-            "mixer": self.mixer,
+            "mixer": mixer,
             "n_agents": info.n_agents,
             "state_dim": info.n_entities * info.n_features,
+            "n_features": info.n_features,
+            "n_actions": info.n_actions,
+            "n_heads": self.n_heads,
             "mixing_embed_dim": self.mixing_embed_dim,
             "hypernet_embed_dim": self.hypernet_embed_dim,
-            "hypernet_activation": self.hypernet_activation,
+            "hypernet_activation": self.resolved_hypernet_activation,
         }
 
     @override(AlgorithmConfig)

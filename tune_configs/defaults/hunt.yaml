@@ -20,17 +20,18 @@ common:
   bootstrap_truncation: false  # the time limit is terminal: no bootstrap on the last step (reference: so)
   absent_agents: masked  # absent agent slots contribute nothing ("reference": every slot from zero observations, MLP only)
   num_envs_per_env_runner: 8  # parallel envs (reference: batch_size_run)
-  mixer: qmix  # monotonic hypernetwork mixer
+  attn_embed_dim: 128  # attention token width, agent network (reference: attn_embed_dim; the MLP ignores it)
+  n_heads: 4  # attention heads of the agent and of the flex_qmix hypernetworks (reference: attn_n_heads)
   mixing_embed_dim: 32  # mixer embedding size
   hypernet_embed_dim: 128  # hypernetwork hidden size
   rmsprop_alpha: 0.99  # RMSprop smoothing
   rmsprop_eps: 1.0e-05  # RMSprop epsilon
 mlp:
+  mixer: qmix  # monotonic mixer, MLP hypernetworks over the flat state (the reference's qmix.yaml)
   hypernet_activation: abs  # mixing-weight activation
-  relative_features: 0  # not used by the MLP (it reads the rows as they are)
 attention:
-  hypernet_activation: softmax  # mixing-weight activation (paper table)
-  relative_features: 4  # MPEv2 rows end with pos (2) and vel (2): also given relative to the agent
+  mixer: flex_qmix  # monotonic mixer, attention hypernetworks over the entity rows with last actions (reference: flex_qmix)
+  hypernet_activation: softmax  # mixing-weight activation: softmax over the embedding (reference: softmax_mixing_weights)
 qmix_mlp:
   epsilon: [[0, 1.0], [1000000, 0.05]]  # [[env_step, value], ...] linear from 1.0 to 0.05 over 1000000 steps
   lr: 0.0005  # RMSprop learning rate

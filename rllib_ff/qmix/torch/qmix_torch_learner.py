@@ -57,7 +57,6 @@ from rllib_ff.modules import (
     QF_PREDS_OUT,
     QF_TARGET_PREDS,
     RESETS,
-    state_features,
 )
 from rllib_ff.qmix.constants import (
     AGENT_MODULE,
@@ -182,6 +181,7 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
                 Keys.ENTITIES: fold(ent),
                 Keys.ENTITY_MASK: fold(b[C.OBS_ENTITY_MASK]),
                 Keys.LAST_ACTION: fold(b[C.OBS_LAST_ACTION]),
+                Keys.ENTITY_LAST_ACTION: fold(b[C.OBS_ENTITY_LAST_ACTION]),
                 Keys.ENTITY_TYPE: entity_type[:, None, None, :]
                 .expand(bsz, t1, n, -1)
                 .transpose(1, 2)
@@ -237,7 +237,8 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
                 best = q_next_target.argmax(-1, keepdim=True)
             next_q = q_next_target.gather(-1, best).squeeze(-1)  # [B, T, N]
         chosen = q[:, :-1].gather(-1, actions.unsqueeze(-1)).squeeze(-1)  # [B, T, N]
-        state = state_features(b[C.STATE], b[C.STATE_MASK])  # [B, T+1, S]
+        # [B, T+1, S] flat (QMIX, VDN), or the entity rows with last actions (flex_qmix).
+        state = mixer.state_input(b[C.STATE], b[C.STATE_MASK], b[C.STATE_LAST_ACTION], b[C.PRESENT])
         q_tot = mixer.mix(chosen, state[:, :-1], active[:, :-1])
         with torch.no_grad():
             next_tot = mixer.mix_target(next_q, state[:, 1:], active[:, 1:])
@@ -262,18 +263,21 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
                 im_loss = td_loss.new_zeros(())
             else:
                 # Imagined Q_tot against the same target: every agent's in- and out-group Q mixed,
-                # the hypernetwork's w1 rows from the state of the group each imagined Q saw.
-                in_a = b[refil.GROUP_A].bool()[:, None, :]
-                present = b[C.STATE_MASK] != 0
-                group_states = tuple(state_features(b[C.STATE], present & g)[:, :-1] for g in (in_a, ~in_a))
+                # the hypernetwork's w1 rows from the entities of the group each imagined Q saw.
+                groups = mixer.imagined_groups(
+                    b[refil.GROUP],
+                    b[refil.AGENT_GROUP][:, :-1],
+                    b[C.STATE][:, :-1],
+                    b[C.STATE_MASK][:, :-1],
+                    chosen.shape[-1],
+                )
                 pick = actions.unsqueeze(-1)
                 im_tot = mixer.mix_imagined(
                     imagined[1][:, :-1].gather(-1, pick).squeeze(-1),
                     imagined[2][:, :-1].gather(-1, pick).squeeze(-1),
                     state[:, :-1],
                     active[:, :-1],
-                    group_states=group_states,
-                    agent_group=b[refil.AGENT_GROUP].bool()[:, :-1],
+                    **groups,
                 )
                 im_loss = (((im_tot - targets) * mask) ** 2).sum() / denom
             loss = refil.combine_losses(td_loss, im_loss, float(lam))
@@ -343,6 +347,7 @@ def _packed_obs(
         Keys.ENTITIES: _pick(ent, flat),
         Keys.ENTITY_MASK: _pick(b[C.OBS_ENTITY_MASK], flat),
         Keys.LAST_ACTION: _pick(b[C.OBS_LAST_ACTION], flat),
+        Keys.ENTITY_LAST_ACTION: _pick(b[C.OBS_ENTITY_LAST_ACTION], flat),
     }
 
     def unpack(q: torch.Tensor) -> torch.Tensor:
