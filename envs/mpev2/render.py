@@ -49,7 +49,7 @@ def render_world(world: World, scenario: Scenario, *, size: int = 400) -> np.nda
         tile[d2 <= r * r] = PALETTE[world.type_of[slot] % len(PALETTE)]
         entered = world.spawn_step[slot]
         if entered >= 0:
-            ring = 2.5 if world.t - entered <= FRESH_STEPS else 1.2
+            ring = 2.5 if world.t - entered < FRESH_STEPS else 1.2  # entered at world.t == entered
             tile[(d2 > (r + 0.5) ** 2) & (d2 <= (r + 0.5 + ring) ** 2)] = 0
     progress = int(size * min(world.t / scenario.t_max, 1.0))
     img[:4, :progress] = [90, 90, 90]
