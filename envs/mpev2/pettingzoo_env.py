@@ -16,9 +16,10 @@ max_entities=None, composition_weights="uniform")``:
   training episodes; see :mod:`mpev2.domains`).
 
 Agents are ``"agent_0" ... "agent_{cap-1}"`` (``possible_agents``), numbered in order of
-appearance; ids are never reused. An agent added at step ``t`` appears in the observations that
-step ``t`` returns and acts from the next step; an agent that leaves is ``terminated`` in its
-last step and removed from ``agents``. All agents are truncated at ``t_max``. Every present
+appearance; ids are never reused. An agent whose entry is drawn at step ``s`` appears in the
+observations that the ``s``-th step returns and acts from the next step (one drawn at ``s = 0``
+never enters); an agent that leaves is ``terminated`` in its last step and removed from
+``agents``. All agents are truncated at ``t_max``. Every present
 agent gets the same team reward. Per step, every agent's info is one shared dict
 ``{"team_return": <episode team return so far>, "entity_counts": {type_name: n}}``.
 Actions must be given only for agents in ``agents``; a missing agent's action is ``no_action``.
