@@ -1228,3 +1228,75 @@ def test_entity_state_puts_agent_slots_first_with_their_last_actions() -> None:
         ]
     )
     torch.testing.assert_close(out.rows[0], want)
+
+
+def plain_flex_mixer(
+    mixer: Any, q: torch.Tensor, state: Any, agent_mask: torch.Tensor, group_masks=None
+) -> torch.Tensor:
+    """FlexQMixer as its docstring states it (the reference code's FlexQMixer), written plainly: per
+    hypernetwork every row's token, key and value, the agent rows' queries, a scaled dot product
+    over the attended rows (an all-masked softmax as 0), out_trans, absent agents zeroed, fc2,
+    zeroed again; means over all N slots; softmax (or abs) weights."""
+    n = agent_mask.shape[-1]
+    agents = state.mask[..., :n]
+
+    def hyper(net: Any, attend: torch.Tensor | None = None) -> torch.Tensor:
+        tokens = torch.relu(net.fc1(state.rows))
+        k = tokens.shape[-1]
+        heads, d = net.n_heads, k // net.n_heads
+        qq, kk, vv = net.in_trans(tokens).chunk(3, dim=-1)
+        split = lambda x: x.reshape(*x.shape[:-1], heads, d)  # noqa: E731
+        scores = torch.einsum("...ihd,...jhd->...hij", split(qq[..., :n, :]), split(kk)) / d**0.5
+        allowed = agents.unsqueeze(-1) & state.mask.unsqueeze(-2)
+        if attend is not None:
+            allowed = allowed & attend
+        w = torch.softmax(scores.masked_fill(~allowed.unsqueeze(-3), float("-inf")), -1).nan_to_num(0.0)
+        out = torch.einsum("...hij,...jhd->...ihd", w, split(vv)).reshape(*agents.shape, k)
+        out = net.out_trans(out).masked_fill(~agents.unsqueeze(-1), 0.0)
+        return net.fc2(out).masked_fill(~agents.unsqueeze(-1), 0.0)
+
+    act = (lambda w: torch.softmax(w, -1)) if mixer.activation == "softmax" else torch.abs
+    w1 = (
+        hyper(mixer.hyper_w_1)
+        if group_masks is None
+        else torch.cat([hyper(mixer.hyper_w_1, g) for g in group_masks], -2)
+    )
+    present = agent_mask if group_masks is None else torch.cat([agent_mask, agent_mask], -1)
+    q = q * present
+    b1 = hyper(mixer.hyper_b_1).mean(-2) * n / mixer.n_agents  # the mean over N slots, n of them here
+    w_final = act(hyper(mixer.hyper_w_final).mean(-2) * n / mixer.n_agents)
+    v = hyper(mixer.V).mean((-2, -1)) * n / mixer.n_agents
+    hidden = torch.nn.functional.elu((q.unsqueeze(-1) * act(w1)).sum(-2) + b1)
+    return (hidden * w_final).sum(-1) + v
+
+
+@pytest.mark.parametrize("imagined", [False, True])
+def test_flex_mixer_equals_its_plain_definition(imagined: bool, attend_path: str) -> None:
+    """The folded hypernetworks (keys folded into the queries, values after the weighted sum,
+    out_trans into fc2, agents summed first for b1 / w_final / V, the per-row part through the
+    attention encoder's machinery) give the plain definition's q_tot and gradients on all three
+    paths, also with REFIL's group masks (an agent attending no row)."""
+    from rllib_ff.modules import FlexQMixer
+
+    torch.manual_seed(0)
+    n, r, d = 3, 9, 11
+    state = flex_state(2, 4, n, r, d, seed=7)
+    agents = state.mask[..., :n]
+    mixer = FlexQMixer(6, d, embed_dim=8, hypernet_embed=32, n_heads=4).double()
+    state = type(state)(state.rows.double(), state.mask)
+    group_masks = None
+    q = torch.randn(2, 4, 2 * n if imagined else n, dtype=torch.float64)
+    if imagined:
+        g = torch.rand(2, 1, n, r) < 0.5
+        g[0, 0, 0] = False  # agent 0 of episode 0 attends nothing in its in-group row
+        group_masks = (g, ~g)
+
+    def grads(fn: Any) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
+        out = fn(q, state, agents, group_masks=group_masks)
+        return out.detach(), torch.autograd.grad(out.sum(), list(mixer.parameters()))
+
+    out, got = grads(mixer)
+    want_out, want = grads(functools.partial(plain_flex_mixer, mixer))
+    torch.testing.assert_close(out, want_out)
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b)

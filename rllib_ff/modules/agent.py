@@ -149,6 +149,7 @@ __all__ = [
     "QF_TARGET_PREDS",
     "RESETS",
     "QMIXAgentModule",
+    "attend_queries",
     "imagined_masks",
 ]
 
@@ -468,6 +469,55 @@ def _attend_layout(
         per_block = max(1, ATTEND_ROWS // max(c, 1))
         blocks += [(min(per_block, n - lo), c) for lo in range(0, n, per_block)]
     return order, order.index_select(0, step) * e + row, blocks, None
+
+
+def attend_queries(
+    rows: torch.Tensor,
+    n: int,
+    attend: torch.Tensor,
+    w_first: torch.Tensor,
+    q: torch.Tensor,
+    w_k2: torch.Tensor,
+    w_v2: torch.Tensor,
+    *,
+    sum_over: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Single-query attention of ``Q = S n`` queries over token rows, through the attention encoder's
+    per-row machinery (the native kernel, else :class:`_AttendHiddenRows`), for the attention
+    mixer's hypernetworks (:class:`rllib_ff.modules.mixer.AttentionHyperNet`).
+
+    ``rows [S, R, D + 1]`` (the inputs of ``S`` steps, with the bias column), query ``i`` belongs to
+    step ``i // n`` and attends its rows ``attend[i] [R]`` (none: values 0); ``w_first [D + 1, K]``
+    makes the tokens ``relu(rows @ w_first)``; ``q [Q, heads, d]``; ``w_k2, w_v2 [heads, d, K]`` (the
+    score scale folded into ``w_k2``). Returns the per-head values ``W_v,h sum_j w_hj token_j``,
+    ``[Q, heads, d]``; with ``sum_over [S, n]`` bool, each step's sum of the values of the queries
+    it marks, ``[S, heads, d]`` (the value projection then applied once per step).
+    """
+    n_steps, r = rows.shape[:2]
+    if attend.shape != (n_steps * n, r):
+        raise ValueError(f"attend must be [{n_steps * n}, {r}], got {tuple(attend.shape)}")
+    kernel = _native_kernel(w_first.shape[1], rows.dtype, rows.device)
+    if kernel is not None:
+        order, blocks, ignore = None, [], None
+        flat, start = _ragged_layout(attend)
+    else:
+        order, flat, blocks, ignore = _attend_layout(attend)
+    # flat indexes the [Q, R] (query, row) pairs; the row's input is row (flat % R) of its query's step.
+    src = torch.div(flat, r * n, rounding_mode="floor") * r + flat % r
+    packed = rows.reshape(-1, rows.shape[-1]).index_select(0, src)
+    if kernel is not None:
+        u = torch.bmm(q.transpose(0, 1).contiguous(), w_k2)  # [heads, Q, K]
+        context, _ = _AttendRaggedRows.apply(packed, w_first, u, start, kernel)
+        if sum_over is not None:
+            keep = sum_over.to(context.dtype).view(1, n_steps, n, 1)
+            context = (context.view(-1, n_steps, n, context.shape[-1]) * keep).sum(2)  # [heads, S, K]
+        return torch.bmm(context, w_v2.transpose(1, 2)).transpose(0, 1)
+    queries = q if order is None else q.index_select(0, order)
+    values, _ = _AttendHiddenRows.apply(packed, w_first, queries, w_k2, w_v2, blocks, ignore, False)
+    values = values if order is None else values.index_select(0, _inverse(order))
+    if sum_over is not None:
+        values = (values.view(n_steps, n, *values.shape[1:]) * sum_over.to(values.dtype).view(n_steps, n, 1, 1)).sum(1)
+    return values
 
 
 class _AttendInputs(NamedTuple):

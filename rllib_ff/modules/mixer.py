@@ -75,6 +75,8 @@ from ray.rllib.utils.annotations import override
 from ray.rllib.utils.typing import NetworkType
 from torch import nn
 
+from rllib_ff.modules.agent import attend_queries
+
 __all__ = [
     "FLEX_QMIX",
     "HYPERNET_ACTIVATIONS",
@@ -310,29 +312,52 @@ class AttentionHyperNet(nn.Module):
         self.out_trans = nn.Linear(embed_dim, embed_dim)
         self.fc2 = nn.Linear(embed_dim, out_dim)
 
-    def forward(self, state: MixerState, n: int, attend: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, state: MixerState, n: int, attend: torch.Tensor | None = None, *, agent_sum: bool = False
+    ) -> torch.Tensor:
         """``state`` rows ``[.., R, D]``, the first ``n`` the agents (queries); ``attend [.., n, R]``
-        bool: which rows each agent attends (default: every present row, for present agents)."""
+        bool: which rows each agent attends (default: every present row, for present agents).
+        Returns ``[.., n, out_dim]``, or with ``agent_sum`` its sum over the agents ``[.., out_dim]``.
+
+        Computed without a key or value per row: the key projection is folded into each query
+        (``q_h . W_k,h t_j = (W_k,h^T q_h) . t_j``), the value projection applied after the weighted
+        sum of tokens (``sum_j w_hj W_v,h t_j = W_v,h sum_j w_hj t_j``), ``out_trans`` folded into
+        ``fc2``, and with ``agent_sum`` the agents summed before those linear maps (exact up to
+        float rounding; on the CPU a fraction of the plain products).
+        """
         rows, mask = state.rows, state.mask
-        agents = mask[..., :n]
-        tokens = torch.relu(self.fc1(rows))
-        k = tokens.shape[-1]
+        lead, (r, dim) = mask.shape[:-1], rows.shape[-2:]
+        k = self.fc1.out_features
         heads, d = self.n_heads, k // self.n_heads
-        w_q, w_k, w_v = self.in_trans.weight.split(k)
-        lead = tokens.shape[:-2]
-        q = (tokens[..., :n, :] @ w_q.T).reshape(*lead, n, heads, d)
-        key = (tokens @ w_k.T).reshape(*lead, -1, heads, d)
-        value = (tokens @ w_v.T).reshape(*lead, -1, heads, d)
-        scores = torch.einsum("...ihd,...jhd->...hij", q, key) * (1.0 / math.sqrt(d))  # [.., heads, n, R]
-        allowed = agents.unsqueeze(-1) & mask.unsqueeze(-2)  # [.., n, R]
+        rows = rows.reshape(-1, r, dim)
+        m = rows.shape[0]
+        agents = mask.reshape(m, r)[:, :n]
+        allowed = agents.unsqueeze(-1) & mask.reshape(m, 1, r)
         if attend is not None:
-            allowed = allowed & attend
-        scores = scores.masked_fill(~allowed.unsqueeze(-3), float("-inf"))
-        weights = torch.softmax(scores, dim=-1).nan_to_num(0.0)  # an all-masked row: 0, as the reference
-        out = torch.einsum("...hij,...jhd->...ihd", weights, value).reshape(*lead, n, k)
+            allowed = allowed & attend.expand(*lead, n, r).reshape(m, n, r)
+        # fc1's bias inside its matmul (a constant-1 column), as the agent encoder's rows.
+        rows = torch.cat([rows, rows.new_ones(m, r, 1)], dim=-1)
+        w_first = torch.cat([self.fc1.weight.T, self.fc1.bias.unsqueeze(0)], dim=0)
+        w_q, w_k, w_v = self.in_trans.weight.split(k)
+        q = torch.relu(rows[:, :n].reshape(m * n, -1) @ w_first) @ w_q.T  # the agents' queries
+        values = attend_queries(
+            rows,
+            n,
+            allowed.reshape(m * n, r),
+            w_first,
+            q.view(m * n, heads, d),
+            w_k.view(heads, d, k) * (1.0 / math.sqrt(d)),
+            w_v.view(heads, d, k),
+            sum_over=agents if agent_sum else None,  # the present agents' values, summed
+        )
+        w_out = self.fc2.weight @ self.out_trans.weight  # [out, K]: fc2 after out_trans
+        b_out = self.fc2.weight @ self.out_trans.bias + self.fc2.bias
+        if agent_sum:
+            out = torch.addmm(agents.sum(1, keepdim=True).to(values.dtype) * b_out, values.reshape(m, k), w_out.T)
+            return out.reshape(*lead, -1)
         keep = agents.unsqueeze(-1)
-        out = self.out_trans(out).masked_fill(~keep, 0.0)
-        return self.fc2(out).masked_fill(~keep, 0.0)
+        out = torch.addmm(b_out, values.reshape(m * n, k), w_out.T).view(m, n, -1).masked_fill(~keep, 0.0)
+        return out.reshape(*lead, n, -1)
 
 
 class FlexQMixer(nn.Module):
@@ -423,9 +448,9 @@ class FlexQMixer(nn.Module):
             w1 = self.hyper_w_1(state, n)
         else:
             w1 = torch.cat([self.hyper_w_1(state, n, attend) for attend in group_masks], dim=-2)
-        b1 = self.hyper_b_1(state, n).sum(-2) / self.n_agents  # the mean over N slots (absent: 0)
-        w_final = self.hyper_w_final(state, n).sum(-2) / self.n_agents
-        v = self.V(state, n).sum((-2, -1)) / (self.n_agents * self.embed_dim)
+        b1 = self.hyper_b_1(state, n, agent_sum=True) / self.n_agents  # the mean over N slots (absent: 0)
+        w_final = self.hyper_w_final(state, n, agent_sum=True) / self.n_agents
+        v = self.V(state, n, agent_sum=True).sum(-1) / (self.n_agents * self.embed_dim)
         return self._weights(w1), b1, self._weights(w_final), v
 
 
