@@ -864,7 +864,8 @@ class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI
         """Q-values ``{QF_PREDS: [M, A]}`` of packed sequences (see the module docstring).
 
         Args:
-            obs: ``entities [M, E, F]``, ``entity_mask [M, E]``, ``last_action [M, A]``.
+            obs: ``entities [M, E, F]``, ``entity_mask [M, E]``, ``last_action [M, A]`` (the MLP's),
+                ``entity_last_action [M, E]`` (the attention backbone's).
             batch_sizes: sequences still running at each step (non-increasing, summing to ``M``).
             target: use the target networks (no gradient).
         """
