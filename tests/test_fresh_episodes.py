@@ -34,6 +34,7 @@ import ray.cloudpickle
 import tree
 from conftest import TINY_WIDTHS
 from mpev2 import Keys
+from mpev2.core import NO_LAST_ACTION
 from mpev2.pettingzoo_env import TEAM_RETURN
 from mpev2.spaces import entity_observation_space
 from ray.rllib.algorithms.algorithm import Algorithm
@@ -174,8 +175,11 @@ class RandomStartEnv(MultiAgentEnv):
                 Keys.ENTITY_TYPE: types.copy(),
                 Keys.ENTITY_MASK: ones.copy(),
                 Keys.LAST_ACTION: np.zeros(self.N_ACTIONS, np.float32),
+                # The contract's per-row previous actions; this env never reports one.
+                Keys.ENTITY_LAST_ACTION: np.full(3, NO_LAST_ACTION, np.int8),
                 Keys.STATE: rows.copy(),
                 Keys.STATE_MASK: ones.copy(),
+                Keys.STATE_LAST_ACTION: np.full(3, NO_LAST_ACTION, np.int8),
             }
         return out
 
