@@ -227,11 +227,13 @@ def test_flex_imagined_mixing_attends_each_group(dims) -> None:
     """The attention mixer's imagined w1 (the reference's imagine path): agent ``i``'s in-group row
     attends only its own group's entities, its out-group row only the other group's; an entity of
     neither group (absent at the episode's first step) changes neither row, while it still changes
-    the full-state b1 (every present row)."""
+    the full-state b1 (every present row). With ``mixer_entities="all"``: under the default
+    ``"agents"`` (the reference's) no non-agent row reaches the mixer at all
+    (tests/test_mixer_entities.py)."""
     from rllib_ff.modules import MixerState
 
     torch.manual_seed(0)
-    mixer = make_config(**ATTENTION).build_learner().module[MIXER_MODULE]
+    mixer = make_config(**ATTENTION, mixer_entities="all").build_learner().module[MIXER_MODULE]
     assert mixer.kind == "flex_qmix"
     n_agents = mixer.mixer.n_agents
     e, d = dims["E"], dims["F"] + dims["A"]

@@ -51,6 +51,11 @@ agent is present give a finite ``q_tot`` (the learner's loss masks them out anyw
 - ``mixing_embed_dim``: int > 0 (default 32).
 - ``hypernet_embed_dim``: int > 0 (default 128).
 - ``hypernet_activation``: ``"abs"`` (default) or ``"softmax"``.
+- ``mixer_entities`` (``"flex_qmix"`` only): the entity rows its hypernetworks attend,
+  ``"agents"`` (default: the present agents only, as the reference code computes it: its MPEv2
+  envs' ``entity_mask``, which the reference's mixer attends with, marks only living agents
+  present, so adversaries, targets and other non-agent entities never reach its mixer, nor
+  REFIL's imagined groups there) or ``"all"`` (every present entity row).
 
 Optimizers and a parameter-less VDN module: RLlib's default
 ``TorchLearner.configure_optimizers_for_module`` builds ``torch.optim.Adam(list(module.parameters()))``
@@ -91,6 +96,8 @@ __all__ = [
     "state_features",
 ]
 
+#: Allowed ``MixerModule`` ``model_config["mixer_entities"]`` values (the first is the default).
+MIXER_ENTITIES = ("agents", "all")
 #: Allowed ``MixerModule`` ``model_config["mixer"]`` values.
 MIXERS = ("qmix", "vdn", "flex_qmix")
 #: The attention-hypernetwork mixer (:class:`FlexQMixer`), the attention backbone's default.
@@ -483,6 +490,11 @@ class MixerModule(TorchRLModule, TargetNetworkAPI):
                 f"model_config['hypernet_activation'] must be one of {HYPERNET_ACTIVATIONS}, got {activation!r}"
             )
         self.kind: str = kind
+        entities = cfg.get("mixer_entities") or MIXER_ENTITIES[0]
+        if entities not in MIXER_ENTITIES:
+            raise ValueError(f"model_config['mixer_entities'] must be one of {MIXER_ENTITIES}, got {entities!r}")
+        #: The rows ``"flex_qmix"`` attends (``model_config["mixer_entities"]``).
+        self.mixer_entities: str = entities
         if kind == FLEX_QMIX:
             n_agents = _cfg_int(cfg, "n_agents", None)
             self.n_actions: int = _cfg_int(cfg, "n_actions", None)
@@ -526,7 +538,7 @@ class MixerModule(TorchRLModule, TargetNetworkAPI):
         actions), :func:`entity_state` for ``"flex_qmix"``. Index it on the leading axes."""
         if self.kind != FLEX_QMIX:
             return state_features(state, state_mask)
-        return entity_state(
+        rows = entity_state(
             state,
             state_mask,
             state_last_action,
@@ -534,6 +546,11 @@ class MixerModule(TorchRLModule, TargetNetworkAPI):
             n_actions=self.n_actions,
             n_agent_rows=self.mixer.n_agents,
         )
+        if self.mixer_entities == "agents":  # the reference's: non-agent rows masked out and zeroed
+            keep = torch.zeros_like(rows.mask)
+            keep[..., : self.mixer.n_agents] = True
+            rows = MixerState(rows.rows.masked_fill(~keep.unsqueeze(-1), 0.0), rows.mask & keep)
+        return rows
 
     def imagined_groups(
         self,
@@ -560,7 +577,10 @@ class MixerModule(TorchRLModule, TargetNetworkAPI):
         group = group.long()
         if self.kind == FLEX_QMIX:
             n_agents = self.mixer.n_agents
-            rows = torch.cat([group[:, :n], group[:, n_agents:]], dim=-1)  # [B, R]
+            others = group[:, n_agents:]
+            if self.mixer_entities == "agents":  # non-agent rows are never attended (state_input)
+                others = torch.full_like(others, -1)
+            rows = torch.cat([group[:, :n], others], dim=-1)  # [B, R]
             own = group[:, :n, None]
             valid = (own >= 0) & (rows[:, None, :] >= 0)
             same = own == rows[:, None, :]

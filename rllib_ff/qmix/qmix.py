@@ -43,7 +43,10 @@ values. The mixer follows the backbone unless set (``mixer=None``): QMIX-MLP the
 ``"qmix"``, QMIX-Attention (and REFIL) the reference's attention-hypernetwork ``"flex_qmix"``
 (:class:`rllib_ff.modules.FlexQMixer`); its weight activation follows the mixer unless set
 (``hypernet_activation=None``): ``"softmax"`` for ``"flex_qmix"`` (the reference's attention
-configs' ``softmax_mixing_weights``), ``"abs"`` otherwise.
+configs' ``softmax_mixing_weights``), ``"abs"`` otherwise. ``mixer_entities`` (``"flex_qmix"``):
+``"agents"`` (default) its hypernetworks attend the present agents' rows only, as the reference
+computes it (its MPEv2 envs mark only living agents present in the mask its mixer attends with);
+``"all"`` every present entity's row.
 
 REFIL (Iqbal et al. 2021; ``refil_lambda``, attention backbone only, default None = off): every
 update also computes each agent's Q with attention restricted to a random group of entities and
@@ -105,6 +108,7 @@ from rllib_ff.flicker_fusion import MODEL_CONFIG_KEY, SETTINGS, FlickerFusionSpe
 from rllib_ff.modules import FLEX_QMIX, MixerModule, QMIXAgentModule
 from rllib_ff.modules.absent_agents import ABSENT_AGENTS
 from rllib_ff.modules.absent_agents import MODEL_CONFIG_KEY as ABSENT_AGENTS_KEY
+from rllib_ff.modules.mixer import MIXER_ENTITIES
 from rllib_ff.qmix.constants import (
     AGENT_MODULE,
     BACKBONES,
@@ -207,6 +211,7 @@ class QMIXConfig(AlgorithmConfig):
         self.mixing_embed_dim = 32
         self.hypernet_embed_dim = 128
         self.hypernet_activation: str | None = None  # None: the mixer's (MIXER_ACTIVATIONS)
+        self.mixer_entities = "agents"  # flex_qmix attends the agent rows only, as the reference
         self.n_train: Mapping[str, int] | Sequence[int] | None = None
         # REFIL (attention only): weight of the imagined TD loss; None = off (plain QMIX).
         self.refil_lambda: float | None = None
@@ -253,6 +258,7 @@ class QMIXConfig(AlgorithmConfig):
         mixing_embed_dim: int | None = NotProvided,
         hypernet_embed_dim: int | None = NotProvided,
         hypernet_activation: str | None = NotProvided,
+        mixer_entities: str | None = NotProvided,
         n_train: Mapping[str, int] | Sequence[int] | None = NotProvided,
         refil_lambda: float | None = NotProvided,
         store_buffer_in_checkpoints: bool | None = NotProvided,
@@ -441,6 +447,7 @@ class QMIXConfig(AlgorithmConfig):
             )
         choice("grad_clip_by", GRAD_CLIP_BY)
         choice("hypernet_activation", (None, *HYPERNET_ACTIVATIONS))
+        choice("mixer_entities", MIXER_ENTITIES)
         for field in (
             "rnn_input_dim",
             "rnn_hidden_dim",
@@ -601,6 +608,7 @@ class QMIXConfig(AlgorithmConfig):
             "mixing_embed_dim": self.mixing_embed_dim,
             "hypernet_embed_dim": self.hypernet_embed_dim,
             "hypernet_activation": self.resolved_hypernet_activation,
+            "mixer_entities": self.mixer_entities,
         }
 
     @override(AlgorithmConfig)

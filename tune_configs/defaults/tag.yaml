@@ -24,6 +24,7 @@ common:
   n_heads: 4  # attention heads of the agent and of the flex_qmix hypernetworks (reference: attn_n_heads)
   mixing_embed_dim: 32  # mixer embedding size
   hypernet_embed_dim: 128  # hypernetwork hidden size
+  mixer_entities: agents  # rows flex_qmix attends: the agents' only, as the reference (its entity_mask marks only agents present); unused by qmix
   rmsprop_alpha: 0.99  # RMSprop smoothing
   rmsprop_eps: 1.0e-05  # RMSprop epsilon
 mlp:
