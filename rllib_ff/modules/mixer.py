@@ -111,6 +111,15 @@ def state_features(state: torch.Tensor, state_mask: torch.Tensor) -> torch.Tenso
     return (state * (state_mask != 0).unsqueeze(-1).to(state.dtype)).flatten(-2)
 
 
+def _check_mixer_args(activation: str, **sizes: Any) -> None:
+    """A mixer's constructor checks: ``activation`` in :data:`HYPERNET_ACTIVATIONS`, every size an int > 0."""
+    if activation not in HYPERNET_ACTIVATIONS:
+        raise ValueError(f"activation must be one of {HYPERNET_ACTIVATIONS}, got {activation!r}")
+    for name, value in sizes.items():
+        if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+            raise ValueError(f"{name} must be an int > 0, got {value!r}")
+
+
 def _present(q: torch.Tensor, agent_mask: torch.Tensor | None) -> torch.Tensor:
     if agent_mask is None:
         return torch.ones_like(q, dtype=torch.bool)
@@ -156,16 +165,9 @@ class QMixer(nn.Module):
         activation: str = "abs",
     ) -> None:
         super().__init__()
-        if activation not in HYPERNET_ACTIVATIONS:
-            raise ValueError(f"activation must be one of {HYPERNET_ACTIVATIONS}, got {activation!r}")
-        for name, value in (
-            ("n_agents", n_agents),
-            ("state_dim", state_dim),
-            ("embed_dim", embed_dim),
-            ("hypernet_embed", hypernet_embed),
-        ):
-            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-                raise ValueError(f"{name} must be an int > 0, got {value!r}")
+        _check_mixer_args(
+            activation, n_agents=n_agents, state_dim=state_dim, embed_dim=embed_dim, hypernet_embed=hypernet_embed
+        )
         self.n_agents = n_agents
         self.state_dim = state_dim
         self.embed_dim = embed_dim
@@ -395,17 +397,14 @@ class FlexQMixer(nn.Module):
         activation: str = "softmax",
     ) -> None:
         super().__init__()
-        if activation not in HYPERNET_ACTIVATIONS:
-            raise ValueError(f"activation must be one of {HYPERNET_ACTIVATIONS}, got {activation!r}")
-        for name, value in (
-            ("n_agents", n_agents),
-            ("entity_dim", entity_dim),
-            ("embed_dim", embed_dim),
-            ("hypernet_embed", hypernet_embed),
-            ("n_heads", n_heads),
-        ):
-            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-                raise ValueError(f"{name} must be an int > 0, got {value!r}")
+        _check_mixer_args(
+            activation,
+            n_agents=n_agents,
+            entity_dim=entity_dim,
+            embed_dim=embed_dim,
+            hypernet_embed=hypernet_embed,
+            n_heads=n_heads,
+        )
         self.n_agents = n_agents
         self.embed_dim = embed_dim
         self.activation = activation
