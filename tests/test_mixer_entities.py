@@ -38,11 +38,15 @@ def tag_state(seed: int = 0) -> dict[str, torch.Tensor]:
     return {"state": state, "state_mask": mask, "state_last_action": last, "agent_present": present, "n": n}
 
 
-def q_tot(mixer, s: dict[str, torch.Tensor]) -> torch.Tensor:
-    state = mixer.state_input(s["state"], s["state_mask"], s["state_last_action"], s["agent_present"])
-    q = torch.linspace(-1.0, 2.0, s["n"]).reshape(1, 1, -1)
+def q_tot(mixer, s: dict[str, torch.Tensor], n_used: int | None = None) -> torch.Tensor:
+    """``q_tot`` of the step, over the first ``n_used`` agent slots (the learner passes the slots up to
+    the last one present in its batch; default all)."""
+    n = s["n"] if n_used is None else n_used
+    present = s["agent_present"][..., :n]
+    state = mixer.state_input(s["state"], s["state_mask"], s["state_last_action"], present)
+    q = torch.linspace(-1.0, 2.0, n).reshape(1, 1, -1)
     with torch.no_grad():
-        return mixer.mix(q, state, s["agent_present"])
+        return mixer.mix(q, state, present)
 
 
 def test_default_is_the_references_agents_only() -> None:
@@ -63,10 +67,11 @@ def test_non_agent_rows_reach_the_mixer_only_with_all(entities: str) -> None:
     agent = {**s, "state": s["state"].clone()}
     agent["state"][..., 0, -4:] += 1.5
     assert not torch.allclose(q_tot(mixer, agent), base)
-    if entities == "agents":
-        assert torch.equal(q_tot(mixer, adv), base)
-    else:
-        assert not torch.allclose(q_tot(mixer, adv), base)
+    for n_used in (None, 3):  # every slot, and only the slots up to the last present one
+        if entities == "agents":
+            assert torch.equal(q_tot(mixer, adv, n_used), q_tot(mixer, s, n_used))
+        else:
+            assert not torch.allclose(q_tot(mixer, adv, n_used), q_tot(mixer, s, n_used))
 
 
 def test_refil_groups_leave_non_agent_rows_out_with_agents() -> None:

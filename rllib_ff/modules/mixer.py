@@ -547,7 +547,7 @@ class MixerModule(TorchRLModule, TargetNetworkAPI):
         )
         if self.mixer_entities == "agents":  # the reference's: non-agent rows masked out and zeroed
             keep = torch.zeros_like(rows.mask)
-            keep[..., : self.mixer.n_agents] = True
+            keep[..., : agent_present.shape[-1]] = True  # entity_state's agent rows: one per given slot
             rows = MixerState(rows.rows.masked_fill(~keep.unsqueeze(-1), 0.0), rows.mask & keep)
         return rows
 
