@@ -6,7 +6,7 @@
 name: reference_tag_absent  # names the output folder <out>/reference_tag_absent/
 envs: [tag]  # the cell where our FF-MLP was furthest from the paper
 methods: [ff_mlp]  # the A/B's method
-seeds: [1]  # the first seed of plans/reference_tag.yaml (more where time allows)
+seeds: [1, 2]  # the seeds of plans/reference_tag.yaml
 budget: {total_env_steps: 1000000, test_interval: 50000, test_episodes: 10}  # the same as plans/reference_tag.yaml
 eval: {episodes: 30, seed: 50000}  # the same as plans/reference_tag.yaml
 overrides: {absent_agents: reference}  # the only difference: the reference's absent-agent rule

@@ -398,6 +398,8 @@ def test_minus_one_is_refused_not_replaced_by_the_default(setter: Any, field: st
         ({"rmsprop_alpha": 1.5}, "rmsprop_alpha", "(0, 1]"),
         ({"gamma": float("nan")}, "gamma", "[0, 1]"),
         ({"double_q": "no"}, "double_q", "bool"),
+        ({"bootstrap_truncation": "false"}, "bootstrap_truncation", "bool"),
+        ({"bootstrap_truncation": 0}, "bootstrap_truncation", "bool"),
         ({"overlap_sampling": 1}, "overlap_sampling", "bool"),
         ({"store_buffer_in_checkpoints": "yes"}, "store_buffer_in_checkpoints", "bool"),
     ],
