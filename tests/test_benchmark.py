@@ -252,8 +252,8 @@ def test_shipped_plans() -> None:
     assert ref.envs == ("tag",) and ref.methods == ("qmix_mlp", "ff_mlp") and ref.seeds == (1, 2)
     assert ref.budget("tag").total_env_steps == 1_000_000 and dict(ref.overrides) == {}
     absent = bm.load_plan(PLANS / "reference_tag_absent.yaml")
-    # The A/B differs from reference_tag's ff_mlp runs in the absent-agent rule only.
-    assert dict(absent.overrides) == {"absent_agents": "reference"} and absent.methods == ("ff_mlp",)
+    # The A/B differs from reference_tag's runs in the absent-agent rule only.
+    assert dict(absent.overrides) == {"absent_agents": "reference"} and absent.methods == ref.methods
     assert (absent.budgets, absent.evaluation) == (ref.budgets, ref.evaluation) and set(absent.seeds) <= set(ref.seeds)
     for plan in (ref, absent):
         plan.check_configs()
