@@ -1,8 +1,9 @@
 """rllib_ff: QMIX (and FlickerFusion) on Ray RLlib's new API stack, over MPEv2.
 
 - ``QMIX``, ``QMIXConfig``: QMIX over a dynamic agent set (``rllib_ff.qmix``);
-- ``evaluate(checkpoint, env, domain, episodes=15, seed=0)``: greedy team returns of a
-  checkpoint's agent module in any MPEv2 domain (``rllib_ff.evaluation``).
+- ``evaluate(checkpoint_or_algo, env, domain, episodes=15, seed=None)``: greedy team returns of a
+  checkpoint's (or a live QMIX algorithm's) agent module in any MPEv2 domain, by default on the
+  episodes ``algo.evaluate()`` plays (``rllib_ff.evaluation``).
 
 Importing the package registers the ``"mpev2/<env>"`` env ids with ``ray.tune``.
 """

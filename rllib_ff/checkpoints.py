@@ -6,7 +6,8 @@ under ``learner_group/learner/rl_module/<AGENT_MODULE>``, the agent RLModule. :f
 reads each once and returns a :class:`TrainedAgent`:
 
 - ``module``: the agent RLModule alone (no env runners, no learner), in eval mode;
-- ``env`` / ``env_config``: what the team was trained on (from the config);
+- ``env`` / ``env_config`` / ``seed``: what the team was trained on and its ``config.seed``
+  (from the config);
 - ``flicker_fusion``: the :class:`rllib_ff.flicker_fusion.FlickerFusionSpec` the module's
   ``model_config`` carries (None: trained without FlickerFusion). Checkpoints written before the
   spec was stored there carry FlickerFusion's settings only in the config; for those the spec is
@@ -51,11 +52,14 @@ _UNREADABLE = (
 class TrainedAgent:
     """The parts of a checkpoint a greedy rollout needs (see the module docstring)."""
 
-    path: Path
+    #: The checkpoint folder; None for a live algorithm (``rllib_ff.evaluation.trained_agent``).
+    path: Path | None
     module: RLModule
     env: Any
     env_config: dict[str, Any] = field(default_factory=dict)
     flicker_fusion: FlickerFusionSpec | None = None
+    #: The training run's ``config.seed`` (the default evaluation seed derives from it).
+    seed: int | None = None
 
 
 def agent_module_path(checkpoint: str | os.PathLike) -> Path:
@@ -132,6 +136,7 @@ def load_trained_agent(checkpoint: str | os.PathLike) -> TrainedAgent:
         env=config.get("env"),
         env_config=dict(config.get("env_config") or {}),
         flicker_fusion=spec,
+        seed=config.get("seed"),
     )
 
 

@@ -1,10 +1,14 @@
 """Greedy evaluation of a trained team in any MPEv2 domain, with fixed seeds.
 
-``rllib_ff.evaluate(checkpoint, env, domain, episodes=15, seed=0)`` loads the checkpoint's agent
-RLModule alone (:func:`rllib_ff.checkpoints.load_trained_agent`: no env runners, no learner) and
-plays ``episodes`` greedy episodes of MPEv2 ``env`` in ``domain`` with the evaluation entry window
+``rllib_ff.evaluate(team, env, domain, episodes=15, seed=None)`` takes the team as a checkpoint
+path (its agent RLModule is loaded alone, :func:`rllib_ff.checkpoints.load_trained_agent`: no env
+runners, no learner), a live :class:`rllib_ff.QMIX` algorithm (its learner's agent module, the
+latest weights: :func:`trained_agent`) or a :class:`TrainedAgent`, and plays ``episodes`` greedy
+episodes of MPEv2 ``env`` in ``domain`` with the evaluation entry window
 (:func:`rllib_ff.rollout.run_episodes`: episode ``i`` reset with ``seed + i``, every agent's GRU
-state fresh when it appears, all present agents in one forward pass per step). Returns are
+state fresh when it appears, all present agents in one forward pass per step). ``seed=None`` is
+:func:`rllib_ff.rollout.evaluation_seed` of the team's training seed, the default of QMIX's
+``algo.evaluate()`` too: in-domain, both give the same returns for the same weights. Returns are
 *team* returns (the env's ``team_return`` info, one shared reward per step; the paper's metric),
 not sums over agents.
 
@@ -30,12 +34,14 @@ from typing import Any
 import mpev2
 import numpy as np
 from mpev2.rllib_env import EVALUATION_ENV_CONFIG
+from ray.rllib.algorithms.algorithm import Algorithm
 from ray.rllib.core.rl_module.rl_module import RLModule
 
 from rllib_ff.checkpoints import TrainedAgent, agent_module_path, load_agent_module, load_trained_agent
 from rllib_ff.contract import MPEV2_PREFIX, inspect_env
 from rllib_ff.flicker_fusion import FlickerFusionSpec
-from rllib_ff.rollout import ObsTransform, RecurrentModulePolicy, UniformRandomPolicy, run_episodes
+from rllib_ff.qmix.constants import AGENT_MODULE
+from rllib_ff.rollout import ObsTransform, RecurrentModulePolicy, UniformRandomPolicy, evaluation_seed, run_episodes
 
 #: Env-config keys of a training run that fix the observation shapes, so evaluation keeps them.
 SHAPE_ENV_CONFIG_KEYS = ("max_entities",)
@@ -79,11 +85,46 @@ def count_parameters(module: RLModule) -> int:
     return sum(p.numel() for name, p in module.named_parameters() if not name.startswith("_target"))
 
 
-def _agent(checkpoint: str | os.PathLike | TrainedAgent) -> TrainedAgent:
-    return checkpoint if isinstance(checkpoint, TrainedAgent) else load_trained_agent(checkpoint)
+#: What names a team: a checkpoint folder, a live QMIX algorithm, or one already loaded.
+Team = str | os.PathLike | Algorithm | TrainedAgent
 
 
-def evaluation_env_config(checkpoint: str | os.PathLike | TrainedAgent, env: str, domain: str) -> dict[str, Any]:
+def trained_agent(algo: Algorithm) -> TrainedAgent:
+    """A live QMIX algorithm as a :class:`TrainedAgent`: its learner's agent module (the weights
+    ``algo.evaluate()`` plays), its config's env, env config, FlickerFusion spec and seed.
+    ``ValueError`` for another algorithm (the PPO baseline: ``rllib_ff.baselines.ppo.evaluate_team_returns``)."""
+    from rllib_ff.qmix.qmix import QMIX
+
+    if not isinstance(algo, QMIX):
+        raise ValueError(
+            f"rllib_ff.evaluate takes a QMIX algorithm, a checkpoint path or a TrainedAgent, got a "
+            f"{type(algo).__name__} algorithm (the PPO baseline: rllib_ff.baselines.ppo.evaluate_team_returns)"
+        )
+    (module,) = algo._on_learners(lambda learner: learner.module[AGENT_MODULE])
+    cfg = algo.config
+    return TrainedAgent(
+        path=None,
+        module=module,
+        env=cfg.env,
+        env_config=dict(cfg.env_config or {}),
+        flicker_fusion=cfg.flicker_fusion_spec(),
+        seed=cfg.seed,
+    )
+
+
+def _agent(team: Team) -> TrainedAgent:
+    if isinstance(team, TrainedAgent):
+        return team
+    if isinstance(team, Algorithm):
+        return trained_agent(team)
+    return load_trained_agent(team)
+
+
+def _seed(agent: TrainedAgent, seed: int | None) -> int:
+    return evaluation_seed(agent.seed) if seed is None else int(seed)
+
+
+def evaluation_env_config(checkpoint: Team, env: str, domain: str) -> dict[str, Any]:
     """The ``MPEv2Env`` config :func:`evaluate` uses: ``env``, ``domain``, the evaluation window and the
     checkpoint's ``SHAPE_ENV_CONFIG_KEYS``; ``ValueError`` if it was trained on another MPEv2 env."""
     mpev2.domains.check_env(env)
@@ -96,9 +137,9 @@ def evaluation_env_config(checkpoint: str | os.PathLike | TrainedAgent, env: str
     else:
         return config  # not recognisably MPEv2 (e.g. a custom id): nothing to check against
     if trained_name != env:
+        what = "the algorithm" if agent.path is None else f"checkpoint {str(agent.path)!r}"
         raise ValueError(
-            f"checkpoint {str(agent.path)!r} was trained on MPEv2 env {trained_name!r}, not {env!r}; "
-            "evaluate it on the env it was trained on"
+            f"{what} was trained on MPEv2 env {trained_name!r}, not {env!r}; evaluate it on the env it was trained on"
         )
     config.update({k: agent.env_config[k] for k in SHAPE_ENV_CONFIG_KEYS if k in agent.env_config})
     return config
@@ -138,16 +179,18 @@ def _play(
 
 
 def evaluate(
-    checkpoint: str | os.PathLike | TrainedAgent,
+    checkpoint: Team,
     env: str,
     domain: str,
     episodes: int = 15,
-    seed: int = 0,
+    seed: int | None = None,
     *,
     obs_transform: ObsTransform | None = None,
     dropout: Mapping[str, Any] | None = None,
 ) -> EvalResult:
-    """Evaluate a checkpoint's team on MPEv2 ``env`` in ``domain`` (see the module docstring).
+    """Evaluate a team (a checkpoint path, a live QMIX algorithm or a :class:`TrainedAgent`) on
+    MPEv2 ``env`` in ``domain`` (see the module docstring; ``seed=None``: the team's default,
+    :func:`rllib_ff.rollout.evaluation_seed` of its training seed).
 
     ``obs_transform`` replaces FlickerFusion's own evaluation dropout (e.g. ``lambda obs, rng: obs``:
     none at all). ``dropout`` instead picks another rule of the team's spec (:func:`dropout_spec`):
@@ -156,18 +199,19 @@ def evaluate(
     """
     agent = _agent(checkpoint)
     env_config = evaluation_env_config(agent, env, domain)
+    seed = _seed(agent, seed)
     returns = _play(agent, env_config, episodes=episodes, seed=seed, obs_transform=obs_transform, dropout=dropout)
     return EvalResult(env, domain, seed, returns, n_params=count_parameters(agent.module))
 
 
-def evaluate_random(
-    checkpoint: str | os.PathLike | TrainedAgent, env: str, domain: str, episodes: int = 15, seed: int = 0
-) -> EvalResult:
+def evaluate_random(checkpoint: Team, env: str, domain: str, episodes: int = 15, seed: int | None = None) -> EvalResult:
     """The uniform-random team (:class:`~rllib_ff.rollout.UniformRandomPolicy`, actions seeded with
-    ``seed``) on exactly the episodes :func:`evaluate` plays for this checkpoint: the same env
-    settings and reset seeds ``seed + i``, so the two results pair episode by episode
+    ``seed``) on exactly the episodes :func:`evaluate` plays for this team (same default ``seed``):
+    the same env settings and reset seeds ``seed + i``, so the two results pair episode by episode
     (:func:`paired_difference`). ``n_params`` is 0."""
-    env_config = evaluation_env_config(_agent(checkpoint), env, domain)
+    agent = _agent(checkpoint)
+    env_config = evaluation_env_config(agent, env, domain)
+    seed = _seed(agent, seed)
     e = mpev2.MPEv2Env(env_config)
     try:
         returns = run_episodes(UniformRandomPolicy(e.get_action_space, seed=seed), e, episodes=episodes, seed=seed)
@@ -204,7 +248,7 @@ def paired_difference(a: EvalResult, b: EvalResult) -> PairedDifference:
 
 
 def render_episode(
-    checkpoint: str | os.PathLike | TrainedAgent,
+    checkpoint: Team,
     env: str,
     domain: str,
     path: str | os.PathLike,
@@ -227,6 +271,7 @@ __all__ = [
     "SHAPE_ENV_CONFIG_KEYS",
     "EvalResult",
     "PairedDifference",
+    "Team",
     "TrainedAgent",
     "agent_module_path",
     "count_parameters",
@@ -238,4 +283,5 @@ __all__ = [
     "load_trained_agent",
     "paired_difference",
     "render_episode",
+    "trained_agent",
 ]

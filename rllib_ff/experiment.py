@@ -342,13 +342,13 @@ def run(
         save_checkpoint(algo, out / CHECKPOINT_DIR, run_state=state)
 
     def evaluate(iteration: int, train_result: Mapping[str, Any]) -> None:
-        ev = algo.evaluate()["evaluation"]["env_runners"]
+        ev = algo.evaluate()["env_runners"]
         per_domain = {}
         for domain in eval_domains:
             if domain == "in_domain" and trains_in_domain:
                 per_domain[domain] = ev  # the same module, episodes and seeds: no need to run it twice
             else:
-                per_domain[domain] = algo.evaluate(domain=domain)["evaluation"]["env_runners"]
+                per_domain[domain] = algo.evaluate(domain=domain)["env_runners"]
         row = {
             ENV_STEPS: steps,
             ITERATION: iteration,

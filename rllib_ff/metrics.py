@@ -11,6 +11,22 @@ the columns the benchmark reads back:
   same evaluation (same module, episodes and reset seeds) in an MPEv2 domain;
 - ``train_team_return_mean``: the mean team return of the last 100 training episodes;
 - ``node_id``: the Ray node a sweep trial ran on.
+
+Team return and RLlib's ``episode_return_mean``
+-----------------------------------------------
+Every return here is a *team* return: the env's one shared reward per step, summed over the
+episode's steps once (the paper's metric; MPEv2's ``team_return`` info). ``algo.train()``'s results
+hold it as ``team_return_mean`` (training episodes, with exploration) and, with
+``evaluation_interval``, as ``result["evaluation"]["env_runners"]["team_return_mean"]`` (greedy,
+fixed seeds; RLlib's layout). RLlib's own ``result["env_runners"]["episode_return_mean"]`` is
+another number: RLlib sums *each agent's* return over the episode's agents, and every present agent
+receives the team reward, so it is ``sum_t r_t * n_t`` (``n_t``: agents present at step ``t``), the
+team return weighted by team size: ``n`` times the team return when the same ``n`` agents play the
+whole episode; with agents entering or leaving, each step counts as often as agents are present
+at it (so it is not comparable across domains of different team sizes). Rank and tune by
+``team_return_mean``; QMIX's greedy evaluation (:meth:`rllib_ff.QMIX.evaluate`) reports
+``episode_return_mean`` equal to ``team_return_mean``, so RLlib's usual
+``evaluation/env_runners/episode_return_mean`` is the team return there.
 """
 
 from __future__ import annotations

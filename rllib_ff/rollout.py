@@ -8,7 +8,11 @@ shared reward per step, the paper's metric), not a sum over agents.
 Seeding, the same for QMIX's ``evaluate()``, ``rllib_ff.evaluate`` and the PPO baseline: episode
 ``i`` is reset with seed ``seed + i``, and the generator given to ``obs_transform`` is
 ``numpy.random.default_rng(seed)``, made once per call. So the same ``seed`` means the same
-episodes for any algorithm.
+episodes for any algorithm. Where a caller gives no ``seed``, it is
+:func:`evaluation_seed` ``(training seed)`` = the training run's ``config.seed`` (0 when None) +
+:data:`EVAL_SEED_OFFSET`: QMIX's ``algo.evaluate()`` and ``rllib_ff.evaluate(algo_or_checkpoint,
+...)`` then play the same episodes, and never a training episode (training resets draw 63-bit
+seeds, :mod:`rllib_ff.env_runner`).
 
 Every step, the observations of the agents present (those not ``terminated`` at an earlier step)
 are stacked per key into one batch; ``obs_transform(stacked, rng)`` (e.g. FlickerFusion's
@@ -37,6 +41,8 @@ from rllib_ff.modules.absent_agents import ABSENT_AGENTS, absent_agents_rule, en
 
 #: RLlib's "every agent" key of terminateds / truncateds.
 ALL_AGENTS = "__all__"
+#: The default evaluation seed is the training seed plus this (see the module docstring).
+EVAL_SEED_OFFSET = 10_000
 
 ObsTransform = Callable[[dict[str, np.ndarray], np.random.Generator], dict[str, np.ndarray]]
 
@@ -108,6 +114,12 @@ class UniformRandomPolicy:
         return [int(self.rng.integers(n)) for n in sizes]
 
 
+def evaluation_seed(training_seed: int | None) -> int:
+    """The default first reset seed of a greedy evaluation of a team trained with ``config.seed =
+    training_seed``: ``training_seed + EVAL_SEED_OFFSET`` (``None`` counts as 0)."""
+    return int(training_seed or 0) + EVAL_SEED_OFFSET
+
+
 def run_episodes(
     policy: Policy,
     env: Any,
@@ -154,4 +166,13 @@ def run_episodes(
     return returns
 
 
-__all__ = ["TEAM_RETURN", "ObsTransform", "Policy", "RecurrentModulePolicy", "UniformRandomPolicy", "run_episodes"]
+__all__ = [
+    "EVAL_SEED_OFFSET",
+    "TEAM_RETURN",
+    "ObsTransform",
+    "Policy",
+    "RecurrentModulePolicy",
+    "UniformRandomPolicy",
+    "evaluation_seed",
+    "run_episodes",
+]

@@ -4,9 +4,11 @@
         --domains in_domain,ood1,ood2 --episodes 15 --seed 0 --out results.json
 
 Each domain runs ``--episodes`` episodes with ``rllib_ff.evaluate`` (the agent RLModule alone,
-the evaluation entry window, episode ``i`` reset with seed ``seed + i``). Prints one row per
-domain (team return mean +- std, min, max, episodes, parameters) and writes ``--out`` atomically
-(temp file + rename) as JSON. The parameter column is the agent network's parameter count: one
+the evaluation entry window, episode ``i`` reset with seed ``seed + i``; without ``--seed``, the
+default of ``rllib_ff.evaluate`` and of QMIX's ``algo.evaluate()``: the checkpoint's training seed
++ 10000). Prints one row per domain (team return mean +- std, min, max, episodes, parameters) and
+writes ``--out`` atomically (temp file + rename) as JSON.
+The parameter column is the agent network's parameter count: one
 module for every domain, so it is equal across domains (plain QMIX-MLP and the "without DA"
 FlickerFusion-MLP read every capacity slot, FlickerFusion-MLP ``N_train`` rows per type, so their
 counts differ). ``--dropout`` (default
@@ -121,7 +123,13 @@ def main(argv: list[str] | None = None) -> int:
         help=f"comma-separated, from {','.join(mpev2.DOMAINS)} (default: all)",
     )
     p.add_argument("--episodes", type=positive_int, default=15, help="episodes per domain")
-    p.add_argument("--seed", type=non_negative_int, default=0, help="episode i of every domain is reset with seed + i")
+    p.add_argument(
+        "--seed",
+        type=non_negative_int,
+        default=None,
+        help="episode i of every domain is reset with seed + i (default: the checkpoint's training seed + 10000, "
+        "as algo.evaluate())",
+    )
     p.add_argument("--out", default=None, help="JSON file to write (optional)")
     p.add_argument(
         "--dropout",
@@ -159,8 +167,9 @@ def main(argv: list[str] | None = None) -> int:
         )
     except (FileNotFoundError, ValueError) as e:
         p.error(f"--checkpoint: {e}")
+    seed = results[0].seed  # --seed, or the default it resolved to
     dropout = "" if args.dropout == "auto" else f", dropout {args.dropout}"
-    print(f"{args.env}: greedy team return over {args.episodes} episodes per domain (seed {args.seed}{dropout})")
+    print(f"{args.env}: greedy team return over {args.episodes} episodes per domain (seed {seed}{dropout})")
     print(format_table(results))
     diffs = [paired_difference(r, b) for r, b in zip(results, randoms)]
     if diffs:
@@ -170,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
             "checkpoint": str(Path(args.checkpoint).resolve()),
             "env": args.env,
             "episodes": args.episodes,
-            "seed": args.seed,
+            "seed": seed,
             "dropout": args.dropout,
             "results": {r.domain: r.summary() for r in results},
         }

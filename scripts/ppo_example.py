@@ -24,6 +24,7 @@ import mpev2
 import ray
 
 from rllib_ff.baselines import ppo
+from rllib_ff.rollout import evaluation_seed
 
 NUM_CPUS = 2
 DESCRIPTION = "Train PPO (one shared module) on MPEv2, report greedy team returns per domain."
@@ -88,7 +89,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                     args.env,
                     domain,
                     args.eval_episodes,
-                    args.seed + ppo.EVAL_SEED_OFFSET,
+                    evaluation_seed(args.seed),  # QMIX's default evaluation seeds (rllib_ff.rollout)
                     flicker_fusion=args.flicker_fusion,
                 )
                 rows.append(ppo.summarize(domain, returns))

@@ -44,7 +44,7 @@ def test_bad_flicker_fusion_values(kwargs, words):
 
 @pytest.mark.slow
 def test_ff_trains_and_evaluates_everywhere_with_same_parameters(ray_session, tmp_path: Path):
-    cfg = build_config("spread", "ff_mlp", seed=0, overrides=TINY, num_env_runners=1)
+    cfg = build_config("spread", "ff_mlp", seed=0, overrides=TINY, num_env_runners=1).evaluation(evaluation_duration=2)
     algo = cfg.build_algo()
     try:
         pieces = algo.env_runner_group.foreach_env_runner(
@@ -61,6 +61,9 @@ def test_ff_trains_and_evaluates_everywhere_with_same_parameters(ray_session, tm
         present = batch[C.PRESENT]
         assert (seen[present] <= np.broadcast_to(in_state, seen.shape)[present]).all()
         assert (seen[present] < np.broadcast_to(in_state, seen.shape)[present]).any()
+        # The live algorithm through rllib_ff.evaluate: the same dropout and episodes as algo.evaluate().
+        live = rllib_ff.evaluate(algo, "spread", "in_domain", episodes=2)
+        assert live.returns == algo.evaluate()["env_runners"]["team_returns"]
         path = tmp_path / "ckpt"
         algo.save_to_path(str(path))
     finally:

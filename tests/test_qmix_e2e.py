@@ -33,7 +33,7 @@ import mpev2
 import torch
 from conftest import TINY_OVERRIDES, load_script
 from ray.rllib.algorithms.algorithm import Algorithm
-from ray.rllib.utils.metrics import ENV_RUNNER_RESULTS, EVALUATION_RESULTS, NUM_ENV_STEPS_SAMPLED_LIFETIME
+from ray.rllib.utils.metrics import ENV_RUNNER_RESULTS, NUM_ENV_STEPS_SAMPLED_LIFETIME
 
 import rllib_ff
 from rllib_ff import QMIX, QMIXConfig
@@ -77,7 +77,7 @@ SPREAD_OVERRIDES = {
 
 
 def eval_returns(algo: Any, **kwargs: Any) -> list[float]:
-    return list(algo.evaluate(**kwargs)[EVALUATION_RESULTS][ENV_RUNNER_RESULTS][TEAM_RETURNS])
+    return list(algo.evaluate(**kwargs)[ENV_RUNNER_RESULTS][TEAM_RETURNS])
 
 
 def steps_lifetime(result: dict[str, Any]) -> int:
@@ -169,6 +169,32 @@ def test_vdn_settles_for_the_safe_state(ray_session: None) -> None:
     assert train_two_step("vdn") == [REWARD_2A] * 2
 
 
+@pytest.mark.slow
+def test_train_results_have_rllibs_layout_and_its_episode_return(ray_session: None) -> None:
+    """``evaluation_interval=1``: the greedy evaluation at ``result["evaluation"]["env_runners"]``, as
+    RLlib's algorithms put it (it used to be nested twice); RLlib's training-side
+    ``episode_return_mean`` sums each agent's return, so with the game's two agents present at every
+    step it is twice the team return of the same episodes."""
+    config = (
+        QMIXConfig()
+        .environment(TwoStepGame)
+        .env_runners(num_env_runners=0, num_envs_per_env_runner=4)
+        .training(**{**TWO_STEP_TRAINING, "train_batch_size": 4})
+        .evaluation(evaluation_interval=1, evaluation_duration=2)
+        .debugging(seed=SEED)
+    )
+    algo = config.build_algo()
+    try:
+        result = algo.train()
+    finally:
+        algo.stop()
+    ev = result["evaluation"][ENV_RUNNER_RESULTS]
+    assert "evaluation" not in result["evaluation"]
+    assert ev["num_episodes"] == len(ev[TEAM_RETURNS]) == 2
+    assert ev["team_return_mean"] == ev["episode_return_mean"] == np.mean(ev[TEAM_RETURNS])
+    assert result[ENV_RUNNER_RESULTS]["episode_return_mean"] == pytest.approx(2 * result["team_return_mean"])
+
+
 # ====================================================================== the spread checkpoint
 @pytest.fixture(scope="module")
 def spread_run(ray_session: None, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
@@ -185,6 +211,9 @@ def spread_run(ray_session: None, tmp_path_factory: pytest.TempPathFactory) -> d
         run = {
             "path": path,
             "returns": returns,
+            # One seed convention: both default to the training seed + 10000.
+            "default_returns": eval_returns(algo),
+            "live": rllib_ff.evaluate(algo, SPREAD, "in_domain", episodes=EVAL_EPISODES),
             "iteration": algo.iteration,
             "result": result,
             "eval_env": eval_env,
@@ -265,6 +294,15 @@ def test_agent_module_alone_evaluates_like_the_algorithm(spread_run: dict[str, A
     res = rllib_ff.evaluate(spread_run["path"], SPREAD, "in_domain", episodes=EVAL_EPISODES, seed=EVAL_SEED)
     assert res.returns == spread_run["returns"]
     assert (res.env, res.domain, res.seed) == (SPREAD, "in_domain", EVAL_SEED)
+
+
+@pytest.mark.slow
+def test_evaluate_takes_the_live_algorithm_and_its_default_seeds(spread_run: dict[str, Any]) -> None:
+    live = spread_run["live"]
+    assert live.returns == spread_run["default_returns"]  # rllib_ff.evaluate(algo) == algo.evaluate()
+    assert live.seed == SEED + 10_000 and live.returns != spread_run["returns"]
+    from_checkpoint = rllib_ff.evaluate(spread_run["path"], SPREAD, "in_domain", episodes=EVAL_EPISODES)
+    assert from_checkpoint.returns == live.returns and from_checkpoint.seed == live.seed
 
 
 @pytest.mark.slow

@@ -84,9 +84,6 @@ DEFAULT_MINIBATCH_SIZE = 512
 DEFAULT_NUM_EPOCHS = 4
 DEFAULT_LR = 3e-4
 DEFAULT_HIDDENS: tuple[int, ...] = (64, 64)
-#: Added to the run seed for evaluation envs. Training sub-envs get 63-bit seeds drawn per reset
-#: (:class:`rllib_ff.env_runner.FreshEpisodeEnvRunner`), never these small ones.
-EVAL_SEED_OFFSET = 10_000
 
 #: Env config keys set here (see ``mpev2.rllib_env``).
 _CFG_DOMAIN = "domain"

@@ -20,7 +20,7 @@ of ``tests/test_qmix_e2e.py``, about 5 s on one CPU)::
     algo = config.build_algo()
     for _ in range(200):
         algo.train()
-    algo.evaluate()["evaluation"]["env_runners"]["team_returns"]  # [8.0, ...] (mixer="vdn": 7.0)
+    algo.evaluate()["env_runners"]["team_returns"]  # [8.0, ...] (mixer="vdn": 7.0)
 
 Game (Rashid et al. 2018, section 6.1)
 --------------------------------------

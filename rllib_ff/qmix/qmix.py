@@ -89,7 +89,6 @@ from ray.rllib.utils.metrics import (
     ENV_RUNNER_RESULTS,
     ENV_RUNNER_SAMPLING_TIMER,
     EPISODE_RETURN_MEAN,
-    EVALUATION_RESULTS,
     LEARNER_RESULTS,
     LEARNER_UPDATE_TIMER,
     NUM_ENV_STEPS_SAMPLED_LIFETIME,
@@ -130,7 +129,7 @@ from rllib_ff.qmix.constants import (
 from rllib_ff.qmix.episodes import episode_to_arrays, team_return
 from rllib_ff.qmix.refil import LAMBDA_RANGE as REFIL_LAMBDA_RANGE
 from rllib_ff.qmix.replay import EpisodeReplayBuffer
-from rllib_ff.rollout import RecurrentModulePolicy, run_episodes
+from rllib_ff.rollout import EVAL_SEED_OFFSET, RecurrentModulePolicy, evaluation_seed, run_episodes
 
 #: The mixer of each backbone when ``QMIXConfig.mixer`` is None: the reference code's (its
 #: ``qmix.yaml`` and ``qmix_atten.yaml`` / ``refil.yaml``).
@@ -148,8 +147,6 @@ FF_KEYS = SETTINGS
 #: The env-config key ``QMIX.evaluate(domain=...)`` sets (the env's domain, e.g. MPEv2's OOD benchmarks).
 DOMAIN_KEY = "domain"
 _UNSET = object()
-#: Evaluation seeds start here (plus the training seed): never the training episodes' seeds.
-EVAL_SEED_OFFSET = 10_000
 QMIX_STATE = "qmix"
 TEAM_RETURNS = "team_returns"
 SAMPLE_TAG = "qmix_sample"
@@ -756,20 +753,33 @@ class QMIX(Algorithm):
             env_config[DOMAIN_KEY] = domain
         return lambda: make_env(cfg.env, env_config, where="QMIXConfig.env")
 
+    @classmethod
+    @override(Algorithm)
+    def _should_create_evaluation_env_runners(cls, eval_config: Any) -> bool:
+        # evaluate() plays on the learner's module; RLlib's evaluation runners would never be used.
+        return False
+
     @override(Algorithm)
     def evaluate(
         self, parallel_train_future: Any = None, *, domain: Any = None, seed: int | None = None
     ) -> dict[str, Any]:
         """Greedy team returns over ``evaluation_duration`` episodes with fixed seeds.
 
+        Returns RLlib's layout, ``{"env_runners": stats}`` (``algo.train()`` with
+        ``evaluation_interval`` puts it under ``result["evaluation"]``, as RLlib's own algorithms do);
+        ``stats``: ``team_return_mean`` / ``team_return_std`` / ``team_returns`` (per episode),
+        ``episode_return_mean`` (here equal to ``team_return_mean``: the team return, not RLlib's
+        training-side sum over agents, see :mod:`rllib_ff.metrics`) and ``num_episodes``.
+
         Runs on the learner's agent module (the latest weights) with :func:`rllib_ff.rollout.run_episodes`;
-        episode ``i`` is reset with ``seed + i``; ``seed`` defaults to the config's seed +
-        ``EVAL_SEED_OFFSET``, so that evaluation episodes differ from training episodes.
+        episode ``i`` is reset with ``seed + i``; ``seed`` defaults to
+        :func:`rllib_ff.rollout.evaluation_seed` of the config's seed (``config.seed + 10_000``), which
+        ``rllib_ff.evaluate`` uses too, so that both play the same episodes and never a training one.
         """
         cfg: QMIXConfig = self.config
         factory = self.evaluation_env_factory(domain=domain)
         episodes = int(cfg.evaluation_duration)
-        seed = int(cfg.seed or 0) + EVAL_SEED_OFFSET if seed is None else int(seed)
+        seed = evaluation_seed(cfg.seed) if seed is None else int(seed)
 
         def play(learner: Any) -> list[float]:
             env = factory()
@@ -789,7 +799,7 @@ class QMIX(Algorithm):
             NUM_EPISODES: len(returns),
             TEAM_RETURNS: returns,
         }
-        return {EVALUATION_RESULTS: {ENV_RUNNER_RESULTS: stats}}
+        return {ENV_RUNNER_RESULTS: stats}
 
     # ------------------------------------------------------------------ checkpoints
     @override(Algorithm)
@@ -845,4 +855,4 @@ class QMIX(Algorithm):
             self._on_learners(set_clock)
 
 
-__all__ = ["QMIX", "QMIXConfig", "piecewise_linear", "policy_mapping_fn"]
+__all__ = ["EVAL_SEED_OFFSET", "QMIX", "QMIXConfig", "piecewise_linear", "policy_mapping_fn"]
