@@ -110,11 +110,14 @@ def test_unknown_replay_key_names_key_and_allowed() -> None:
         [[100, 1.0], [0, 0.05]],  # decreasing steps
         [[0, 1.5]],  # value > 1
         [[0, 1.0], [10, -0.1]],  # value < 0
+        [[-100, 1.0], [1000, 0.05]],  # a negative env step
+        [[0, 1.0], [float("nan"), 0.05]],  # not a number
+        [[0, True]],  # a bool is no value
     ],
 )
 def test_bad_epsilon_schedule(schedule: list) -> None:
     msg = check_raises(base().training(epsilon=schedule), "QMIXConfig.epsilon")
-    assert "[env_step, value]" in msg or "increasing steps and values in [0, 1]" in msg
+    assert "[env_step, value]" in msg or ("env steps >= 0 in increasing order" in msg and "values in [0, 1]" in msg)
 
 
 def test_scalar_epsilon_names_field() -> None:
@@ -123,6 +126,39 @@ def test_scalar_epsilon_names_field() -> None:
 
 def test_good_epsilon_schedule_validates() -> None:
     base().training(epsilon=[[0, 1.0], [10, 0.5], [10, 0.2], [1000, 0.05]]).validate()
+
+
+# ---------------------------------------------------------------------------- units and widths (issue 30)
+def test_episode_counted_knobs_say_episodes() -> None:
+    # RLlib counts these in timesteps: every message about them says they count episodes.
+    msg = check_raises(base().training(train_batch_size=6000), "train_batch_size=6000", "episodes", "not timesteps")
+    assert "replay_buffer_config['capacity']=5000 episodes" in msg
+    check_raises(base().training(target_network_update_freq=0), "target_network_update_freq", "whole episodes")
+    check_raises(base().training(replay_buffer_config={"capacity": 0}), "capacity", "whole episodes")
+    # RLlib's per-learner batch (timesteps) is never read by QMIX: refused, pointing at train_batch_size.
+    check_raises(
+        base().training(train_batch_size_per_learner=512),
+        "QMIXConfig.train_batch_size_per_learner=512",
+        "timesteps",
+        "allowed: None",
+        "train_batch_size, QMIX's batch in whole episodes",
+    )
+
+
+def test_evaluation_knobs_qmix_cannot_honour_are_refused() -> None:
+    cfg = base().evaluation(evaluation_duration=1000, evaluation_duration_unit="timesteps")
+    check_raises(cfg, "QMIXConfig.evaluation_duration_unit='timesteps'", "allowed: ['episodes']")
+    cfg = base().evaluation(evaluation_num_env_runners=2)
+    check_raises(cfg, "QMIXConfig.evaluation_num_env_runners=2", "allowed: 0", "on the learner")
+    check_raises(base().evaluation(evaluation_duration="auto"), "QMIXConfig.evaluation_duration", "episodes")
+    base().evaluation(evaluation_duration=3, evaluation_duration_unit="episodes").validate()
+
+
+@pytest.mark.parametrize("field", ["rnn_input_dim", "rnn_hidden_dim", "attn_embed_dim", "hypernet_embed_dim"])
+def test_too_wide_layers_are_refused_with_the_range(field: str) -> None:
+    # rnn_hidden_dim=100000 used to pass validation and fail ~50 s later on the env runner (a 120 GB GRU).
+    check_raises(base().training(**{field: 100_000}), f"QMIXConfig.{field}=100000", "[1, 4096]")
+    base().training(**{field: 4096}).validate()  # the widest allowed validates (no module is built here)
 
 
 # ---------------------------------------------------------------------------- attention heads

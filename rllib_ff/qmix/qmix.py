@@ -25,7 +25,11 @@ Training knobs follow RLlib's DQN names where one exists: ``lr``, ``gamma``, ``d
 agent and mixer gradients together; ``"norm"`` per tensor; ``"value"`` elementwise), ``epsilon``
 (``[[env_step, value], ...]``, piecewise linear),
 ``target_network_update_freq`` (in episodes here, as in the paper), ``replay_buffer_config``
-(``{"capacity": <episodes>}``), ``train_batch_size`` (episodes per update).
+(``{"capacity": <episodes>}``), ``train_batch_size`` (episodes per update): these three count whole
+episodes where RLlib's count timesteps (:meth:`QMIXConfig.training`). Widths are ints in ``[1,
+MAX_WIDTH]``. Evaluation (:meth:`QMIX.evaluate`) counts ``evaluation_duration`` in episodes
+(``evaluation_duration_unit="episodes"``, the only unit allowed) and runs on the learner
+(``evaluation_num_env_runners=0``, the only value allowed); its result has RLlib's layout.
 
 Defaults are the reference code's (the paper's appendix agrees): RMSprop (alpha 0.99, eps 1e-5),
 lr 3e-4, gamma 0.99, grad-norm clip 10, target copy every 200 episodes, replay 5000 episodes,
@@ -147,6 +151,17 @@ FF_KEYS = SETTINGS
 #: The env-config key ``QMIX.evaluate(domain=...)`` sets (the env's domain, e.g. MPEv2's OOD benchmarks).
 DOMAIN_KEY = "domain"
 _UNSET = object()
+#: Widest layer a width knob (rnn_input_dim, rnn_hidden_dim, attn_embed_dim, mixing_embed_dim,
+#: hypernet_embed_dim) may ask for. The GRU alone holds 3 H (I + H) weights: at H = 100_000 that is
+#: 120 GB, which no env runner can allocate (RLlib then reports the dead runner later as an
+#: IndexError); at 4096 it is 0.4 GB (x4 on the learner with target, gradients and RMSprop).
+MAX_WIDTH = 4096
+#: Widths of the network (each in [1, MAX_WIDTH]).
+WIDTH_FIELDS = ("rnn_input_dim", "rnn_hidden_dim", "attn_embed_dim", "mixing_embed_dim", "hypernet_embed_dim")
+#: Counts of whole episodes (RLlib's knobs of the same names count timesteps).
+EPISODE_FIELDS = ("train_batch_size", "target_network_update_freq")
+#: The one evaluation unit: QMIX evaluates whole greedy episodes.
+EVALUATION_DURATION_UNIT = "episodes"
 QMIX_STATE = "qmix"
 TEAM_RETURNS = "team_returns"
 SAMPLE_TAG = "qmix_sample"
@@ -261,8 +276,15 @@ class QMIXConfig(AlgorithmConfig):
         store_buffer_in_checkpoints: bool | None = NotProvided,
         **kwargs: Any,
     ) -> QMIXConfig:
-        """Set QMIX's knobs (and AlgorithmConfig's: ``lr``, ``gamma``, ``grad_clip``,
-        ``train_batch_size`` (episodes), ``replay_buffer_config={"capacity": episodes}``)."""
+        """Set QMIX's knobs (and AlgorithmConfig's: ``lr``, ``gamma``, ``grad_clip``, ``train_batch_size``).
+
+        Three knobs keep RLlib's DQN names but count **whole episodes**, as the paper and the reference
+        code do (RLlib's count timesteps): ``train_batch_size`` (episodes per update, default 32),
+        ``target_network_update_freq`` (episodes added to the replay between target copies, 200) and
+        ``replay_buffer_config={"capacity": ...}`` (episodes held, 5000). :meth:`validate` says so in
+        every message about them, refuses a batch larger than the replay and RLlib's timestep batch
+        ``train_batch_size_per_learner``.
+        """
         super().training(**kwargs)
         for name, value in locals().items():
             if name not in ("self", "kwargs", "__class__") and value is not NotProvided:
@@ -445,18 +467,29 @@ class QMIXConfig(AlgorithmConfig):
         choice("grad_clip_by", GRAD_CLIP_BY)
         choice("hypernet_activation", (None, *HYPERNET_ACTIVATIONS))
         choice("mixer_entities", MIXER_ENTITIES)
-        for field in (
-            "rnn_input_dim",
-            "rnn_hidden_dim",
-            "attn_embed_dim",
-            "n_heads",
-            "mixing_embed_dim",
-            "hypernet_embed_dim",
-            "train_batch_size",
-        ):
+        for field in (*WIDTH_FIELDS, "n_heads", "num_updates_per_iteration"):
             positive(field)
-        for field in ("target_network_update_freq", "num_updates_per_iteration"):
-            positive(field)
+        for field in WIDTH_FIELDS:
+            if getattr(self, field) > MAX_WIDTH:
+                raise ValueError(
+                    f"QMIXConfig.{field}={getattr(self, field)!r} is too wide; allowed: an int in [1, {MAX_WIDTH}] "
+                    "(wider layers cannot be allocated on the env runners)"
+                )
+        for field in EPISODE_FIELDS:
+            v = getattr(self, field)
+            if not (isinstance(v, int) and not isinstance(v, bool)) or v <= 0:
+                raise ValueError(
+                    f"QMIXConfig.{field} counts whole episodes (not timesteps, unlike RLlib's) and must be a "
+                    f"positive int, got {v!r}"
+                )
+        own_per_learner = self._train_batch_size_per_learner  # the property derives one from train_batch_size
+        if own_per_learner is not None:
+            raise ValueError(
+                f"QMIXConfig.train_batch_size_per_learner={own_per_learner!r} is RLlib's batch "
+                "in timesteps, which QMIX does not read; allowed: None. Set train_batch_size, QMIX's batch in "
+                "whole episodes per update"
+            )
+        self._validate_evaluation()
         if self.num_episodes_per_sample is not None:
             positive("num_episodes_per_sample")
         positive("lr", integer=False)
@@ -481,30 +514,58 @@ class QMIXConfig(AlgorithmConfig):
                 f"QMIXConfig.attn_embed_dim={self.attn_embed_dim} must be divisible by n_heads={self.n_heads}"
             )
         capacity = (self.replay_buffer_config or {}).get("capacity")
-        positive("replay_buffer_config['capacity']", capacity)  # None (missing) fails here too
+        if not (isinstance(capacity, int) and not isinstance(capacity, bool)) or capacity <= 0:  # None: missing
+            raise ValueError(
+                "QMIXConfig.replay_buffer_config['capacity'] counts whole episodes (not timesteps, unlike "
+                f"RLlib's) and must be a positive int, got {capacity!r}"
+            )
         extra = set(self.replay_buffer_config) - {"capacity"}
         if extra:
-            raise ValueError(f"QMIXConfig.replay_buffer_config: unknown key(s) {sorted(extra)}; allowed: ['capacity']")
+            raise ValueError(
+                f"QMIXConfig.replay_buffer_config: unknown key(s) {sorted(extra)}; allowed: ['capacity'] (in "
+                "whole episodes)"
+            )
         if capacity < self.train_batch_size:  # the replay would never hold a batch: no update, ever
             raise ValueError(
-                f"QMIXConfig.replay_buffer_config['capacity']={capacity} must be >= train_batch_size="
-                f"{self.train_batch_size} (episodes per update), or no update ever happens"
+                f"QMIXConfig.replay_buffer_config['capacity']={capacity} episodes must be >= train_batch_size="
+                f"{self.train_batch_size} (episodes per update, not timesteps), or no update ever happens"
             )
 
         def is_point(p: Any) -> bool:
-            return isinstance(p, Sequence) and len(p) == 2 and all(isinstance(x, (int, float)) for x in p)
+            return isinstance(p, Sequence) and len(p) == 2 and all(_is_number(x) and math.isfinite(x) for x in p)
 
         if not isinstance(self.epsilon, Sequence) or not self.epsilon or not all(map(is_point, self.epsilon)):
             raise ValueError(f"QMIXConfig.epsilon must be a schedule [[env_step, value], ...], got {self.epsilon!r}")
         steps = [p[0] for p in self.epsilon]
-        if steps != sorted(steps) or any(not 0.0 <= p[1] <= 1.0 for p in self.epsilon):
-            raise ValueError(f"QMIXConfig.epsilon needs increasing steps and values in [0, 1], got {self.epsilon!r}")
+        if steps[0] < 0 or steps != sorted(steps) or any(not 0.0 <= p[1] <= 1.0 for p in self.epsilon):
+            raise ValueError(
+                "QMIXConfig.epsilon needs env steps >= 0 in increasing order (a repeated step is a jump) and values "
+                f"in [0, 1], got {self.epsilon!r}"
+            )
         if self.env is None:
             raise ValueError("QMIXConfig.env is not set: call .environment(<registered env id>) or pass an env class")
         if self.num_learners > 0:
             raise ValueError("QMIXConfig.num_learners must be 0 (one local learner) in this version")
         self.env_info()  # checks the observation contract
         self.flicker_fusion_spec()  # checks FlickerFusion's n_train against the env
+
+    def _validate_evaluation(self) -> None:
+        """RLlib's evaluation knobs that QMIX's :meth:`QMIX.evaluate` cannot honour are refused, not ignored."""
+        if self.evaluation_duration_unit != EVALUATION_DURATION_UNIT:
+            raise ValueError(
+                f"QMIXConfig.evaluation_duration_unit={self.evaluation_duration_unit!r} is not allowed; allowed: "
+                f"[{EVALUATION_DURATION_UNIT!r}] (QMIX evaluates whole greedy episodes: evaluation_duration "
+                "counts them)"
+            )
+        d = self.evaluation_duration
+        if not (isinstance(d, int) and not isinstance(d, bool)) or d <= 0:
+            raise ValueError(f"QMIXConfig.evaluation_duration must be a positive int (episodes), got {d!r}")
+        if self.evaluation_num_env_runners != 0:
+            raise ValueError(
+                f"QMIXConfig.evaluation_num_env_runners={self.evaluation_num_env_runners!r} is not allowed; "
+                "allowed: 0 (QMIX evaluates on the learner's agent module, in the driver, never on RLlib's "
+                "evaluation env runners)"
+            )
 
     def env_info(self) -> EnvInfo:
         """:class:`EnvInfo` of the configured env (built once per env / env_config / n_train)."""
