@@ -14,11 +14,14 @@ reads each once and returns a :class:`TrainedAgent`:
   built from those settings and the training env, exactly as training built it.
 
 A missing or unreadable piece gives ``ValueError`` naming the checkpoint and the file: without the
-config a checkpoint's env is unknown, and evaluation never guesses.
+config a checkpoint's env is unknown, and evaluation never guesses. :func:`restore_algorithm`
+(``algo.restore_from_path``, used to resume a run) names the unreadable file too when RLlib's
+restore fails on one (RLlib's own error names none).
 """
 
 from __future__ import annotations
 
+import json
 import os
 import pickle
 from collections.abc import Mapping
@@ -140,4 +143,47 @@ def load_trained_agent(checkpoint: str | os.PathLike) -> TrainedAgent:
     )
 
 
-__all__ = ["TrainedAgent", "agent_module_path", "algorithm_config", "load_agent_module", "load_trained_agent"]
+def unreadable_files(checkpoint: str | os.PathLike) -> list[tuple[Path, str]]:
+    """``(file, reason)`` for every ``*.pkl`` (pickle) and ``*.json`` file under ``checkpoint`` that
+    cannot be read back (truncated, random bytes), in path order."""
+    bad = []
+    for path in sorted(Path(checkpoint).rglob("*")):
+        if path.suffix not in (".pkl", ".json") or not path.is_file():
+            continue
+        try:
+            if path.suffix == ".pkl":
+                with open(path, "rb") as f:
+                    pickle.load(f)
+            else:
+                json.loads(path.read_text())
+        except (*_UNREADABLE, RuntimeError) as e:
+            bad.append((path, f"{type(e).__name__}: {e}"))
+    return bad
+
+
+def restore_algorithm(algo: Any, checkpoint: str | os.PathLike) -> None:
+    """``algo.restore_from_path(checkpoint)``; when that fails, ``ValueError`` naming the checkpoint
+    and the file(s) in it that cannot be read (RLlib's own error names none); re-raised unchanged
+    when every file reads (the failure is elsewhere)."""
+    try:
+        algo.restore_from_path(str(Path(checkpoint).resolve()))
+    except (*_UNREADABLE, RuntimeError) as e:
+        bad = unreadable_files(checkpoint)
+        if not bad:
+            raise
+        files = "; ".join(f"{p} ({why})" for p, why in bad)
+        raise ValueError(
+            f"cannot restore checkpoint {str(checkpoint)!r}: {len(bad)} file(s) cannot be read: {files}. "
+            f"RLlib's error: {type(e).__name__}: {e}"
+        ) from e
+
+
+__all__ = [
+    "TrainedAgent",
+    "agent_module_path",
+    "algorithm_config",
+    "load_agent_module",
+    "load_trained_agent",
+    "restore_algorithm",
+    "unreadable_files",
+]

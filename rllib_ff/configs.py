@@ -33,6 +33,7 @@ A trial's ``build_config(env, method, overrides=...)`` overrides are
 
 from __future__ import annotations
 
+import difflib
 import inspect
 import re
 from collections.abc import Mapping, Sequence
@@ -184,6 +185,56 @@ def training_overrides(env: str, method: str) -> dict[str, Any]:
     method_cfg = dict(check_method(method))
     d = load_defaults(env)
     return {**d["common"], **d[method_cfg["backbone"]], **d[defaults_section(method)], **method_cfg}
+
+
+#: Keys a run takes elsewhere than from its overrides, and where (named when one is given as an override).
+SET_ELSEWHERE: Mapping[str, str] = MappingProxyType(
+    {
+        "seed": "the run's seed (scripts: --seed)",
+        "num_env_runners": "the run's num_env_runners (scripts: --num-env-runners)",
+        "evaluation_duration": "the env's budget.test_episodes (tune_configs/defaults/<env>.yaml)",
+    }
+)
+
+
+def check_overrides(method: str, overrides: Mapping[str, Any] | None) -> dict[str, Any]:
+    """``overrides`` of ``build_config(env, method, overrides=...)`` (``--set``, sweep and plan
+    values) as a dict, checked before any of them is applied: ``ValueError`` naming the key and the
+    allowed keys for a key that is neither a :func:`settable_keys` field nor ``flicker_fusion``;
+    for a ``flicker_fusion`` that is not a mapping of ``QMIXConfig.flicker_fusion()`` arguments; and
+    for one on a method without FlickerFusion that sets anything but ``enabled`` (it would be
+    ignored; ``enabled`` itself is checked against the method by ``build_config``)."""
+    check_method(method)
+    overrides = dict(overrides or {})
+    allowed = sorted(settable_keys() | {FLICKER_FUSION})
+    for key in overrides:
+        if key not in allowed:
+            where = f"; {key} is set by {SET_ELSEWHERE[key]}" if key in SET_ELSEWHERE else ""
+            close = difflib.get_close_matches(str(key), allowed, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close and not where else ""
+            raise ValueError(
+                f"override {key!r} is not a QMIXConfig training()/env-runner field{hint}{where}; allowed: {allowed}"
+            )
+    ff = overrides.get(FLICKER_FUSION)
+    if ff is None:
+        return overrides
+    ff_keys = list(_ff_keys())
+    if not isinstance(ff, Mapping):
+        raise ValueError(
+            f"override {FLICKER_FUSION} must be a mapping of flicker_fusion() arguments, got {ff!r}; "
+            f"allowed keys: {ff_keys}"
+        )
+    unknown = sorted(set(ff) - set(ff_keys), key=str)
+    if unknown:
+        raise ValueError(f"override {FLICKER_FUSION}: unknown key(s) {unknown}; allowed: {ff_keys}")
+    ignored = sorted(set(ff) - {"enabled"})
+    if FLICKER_FUSION not in METHODS[method] and ignored:
+        ff_methods = [m for m, v in METHODS.items() if FLICKER_FUSION in v]
+        raise ValueError(
+            f"override {FLICKER_FUSION} sets {ignored}, but method {method!r} has no FlickerFusion, which would "
+            f"ignore them; a {FLICKER_FUSION} override is allowed only for {ff_methods}"
+        )
+    return overrides
 
 
 # ---------------------------------------------------------------------------- sweep configs

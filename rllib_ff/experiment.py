@@ -7,7 +7,8 @@ trains until the budget, evaluates every ``test_interval`` env steps (in-domain,
 ``<out>/checkpoint`` after every evaluation (the last one kept; the final one when the budget is
 reached). ``build_config`` merges a partial ``flicker_fusion`` override into the method's setting
 and refuses an override that contradicts the method (``backbone``, ``flicker_fusion.enabled`` /
-``mode``). Files are written atomically (temp file / directory +
+``mode``) or a key that is no QMIXConfig field, naming the key and the allowed ones
+(:func:`rllib_ff.configs.check_overrides`). Files are written atomically (temp file / directory +
 rename), so a crash, a kill or a full disk leaves the previous checkpoint intact.
 
 Each checkpoint carries ``run_state.json`` (:data:`RUN_STATE`): the evaluation rows so far, the
@@ -46,12 +47,14 @@ import mpev2
 from mpev2.fileio import atomic_file, current_umask
 from ray.rllib.utils.metrics import ALL_MODULES, LEARNER_RESULTS
 
+from rllib_ff.checkpoints import restore_algorithm
 from rllib_ff.configs import (
     FLICKER_FUSION,
     METHODS,
     REFIL_KEY,
     RUNNER_KEYS,
     check_method,
+    check_overrides,
     load_defaults,
     training_overrides,
 )
@@ -131,12 +134,9 @@ def build_config(
     """QMIXConfig for MPEv2 ``env`` and ``method`` (``rllib_ff.configs.METHODS``)."""
     import rllib_ff  # noqa: F401 - registers the mpev2/<env> ids
 
-    overrides = dict(overrides or {})
+    overrides = check_overrides(method, overrides)
     defaults = training_overrides(env, method)
-    given_ff = overrides.pop(FLICKER_FUSION, None)
-    if given_ff is not None and not isinstance(given_ff, Mapping):
-        raise ValueError(f"override {FLICKER_FUSION} must be a mapping of flicker_fusion() arguments, got {given_ff!r}")
-    given_ff = dict(given_ff or {})
+    given_ff = dict(overrides.pop(FLICKER_FUSION, None) or {})
     method_ff = {"enabled": False, **dict(check_method(method).get(FLICKER_FUSION) or {})}
     fixed = {"backbone": (defaults["backbone"], overrides.get("backbone"))}
     fixed.update({f"{FLICKER_FUSION}.{k}": (method_ff.get(k), given_ff.get(k)) for k in METHOD_FF_KEYS})
@@ -318,7 +318,7 @@ def run(
     rows: list[dict[str, Any]] = []
     steps, next_test, wall0 = 0, 0, 0.0
     if saved is not None:
-        algo.restore_from_path(str((out / CHECKPOINT_DIR).resolve()))
+        restore_algorithm(algo, out / CHECKPOINT_DIR)  # an unreadable file: ValueError naming it
         rows, steps, next_test, wall0 = saved["rows"], saved["env_steps"], saved["next_test"], saved["wall_s"]
         log(f"resumed {out / CHECKPOINT_DIR} at {steps} env steps ({len(rows)} evaluations done)")
         atomic_write_text(out / EVAL_CSV, _rows_to_csv(rows, fields))

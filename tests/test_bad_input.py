@@ -5,10 +5,12 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import mpev2
 import numpy as np
+import pandas as pd
 import pytest
 from conftest import load_script
 from mpev2.render import write_animation
@@ -76,6 +78,53 @@ def test_evaluate_script_refuses_bad_counts(capsys: pytest.CaptureFixture[str], 
         evaluate.main(["--checkpoint", "nowhere", "--env", "spread", flag, value])
     assert info.value.code == 2
     assert flag in capsys.readouterr().err
+
+
+def _report_plan_and_run(tmp_path: Path):
+    """A one-run benchmark plan and that run's folder with a valid final_eval.json and eval.csv."""
+    import rllib_ff.benchmark as bm
+    from rllib_ff.experiment import EVAL_CSV, csv_fields
+
+    plan = bm.parse_plan(
+        {
+            "name": "t",
+            "envs": ["spread"],
+            "methods": ["qmix_mlp"],
+            "seeds": [0],
+            "budget": {"total_env_steps": 800, "test_interval": 400, "test_episodes": 2},
+            "eval": {"episodes": 2, "seed": 50000},
+        }
+    )
+    out = bm.run_dir(tmp_path, "spread", "qmix_mlp", 0)
+    out.mkdir(parents=True)
+    done = {"episodes": 2, "seed": 50000, "returns": {d: [-1.0, -2.0] for d in bm.EVAL_DOMAINS}}
+    (out / bm.FINAL_EVAL).write_text(json.dumps(done))
+    fields = csv_fields(tuple(bm.EVAL_DOMAINS))
+    pd.DataFrame([dict.fromkeys(fields, 0.0), dict.fromkeys(fields, 400.0)]).to_csv(out / EVAL_CSV, index=False)
+    return plan, out / bm.FINAL_EVAL, out / EVAL_CSV
+
+
+def test_report_names_a_damaged_run_file(tmp_path: Path) -> None:
+    """``benchmark.py --only-report`` (``collect``) on a truncated final_eval.json or a garbage eval.csv line."""
+    from rllib_ff.benchmark.report import collect
+
+    plan, final, csv = _report_plan_and_run(tmp_path)
+    results, curves, missing = collect(plan, tmp_path)
+    assert len(results) == 6 and len(curves) == 6 and not missing
+    good_json, good_csv = final.read_text(), csv.read_text()
+    final.write_text(good_json[: len(good_json) // 2])
+    with pytest.raises(ValueError, match=rf"^{final}: not readable JSON \(JSONDecodeError"):
+        collect(plan, tmp_path)
+    final.write_text(json.dumps({"episodes": 2, "seed": 50000, "returns": {"in_domain": [1.0]}}))
+    with pytest.raises(ValueError, match=rf"^{final}: returns.ood1 must be a non-empty list of numbers, got None"):
+        collect(plan, tmp_path)
+    final.write_text(good_json)
+    csv.write_text(good_csv + "garbage\n")
+    with pytest.raises(ValueError, match=rf"^{csv}: line 4: env_steps='garbage' is missing or not a number"):
+        collect(plan, tmp_path)
+    csv.write_text(good_csv + "1,2,3,4,5,6,7,8,9,10,11,12,13,14,15,16,17,18,19,20\n")
+    with pytest.raises(ValueError, match=rf"^{csv}: not a readable CSV \(ParserError"):
+        collect(plan, tmp_path)
 
 
 def test_quickstart_refuses_an_unwritable_out_before_training(

@@ -11,6 +11,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+import pickle
 import signal
 import subprocess
 import sys
@@ -108,6 +109,69 @@ def test_override_contradicting_the_method_is_refused(method: str, overrides: di
         build_config("spread", method, overrides=overrides)
     with pytest.raises(ValueError, match="must be a mapping"):
         build_config("spread", "ff_mlp", overrides={"flicker_fusion": "on"})
+
+
+@pytest.mark.parametrize(
+    ("overrides", "words"),
+    [
+        ({"lrr": 1e-3}, ["override 'lrr'", "did you mean 'lr'", "allowed: [", "'rnn_hidden_dim'"]),
+        ({"seed": 3}, ["override 'seed'", "set by the run's seed (scripts: --seed)", "allowed: ["]),
+        ({"evaluation_duration": 5}, ["override 'evaluation_duration'", "budget.test_episodes", "allowed: ["]),
+        ({"relative_features": -1}, ["override 'relative_features'", "allowed: ["]),
+        ({"flicker_fusion": {"bogus": 1}}, ["flicker_fusion: unknown key(s) ['bogus']", "'train_draw'", "'n_train'"]),
+    ],
+)
+def test_unknown_override_key_is_named_with_the_allowed_keys(overrides: dict, words: list[str]) -> None:
+    # These used to end in a raw TypeError from QMIXConfig.training() naming no allowed key.
+    with pytest.raises(ValueError) as info:
+        build_config("spread", "ff_mlp", overrides=overrides)
+    assert all(w in str(info.value) for w in words), str(info.value)
+
+
+def test_flicker_fusion_override_on_a_method_without_it_is_refused() -> None:
+    # qmix_mlp has no FlickerFusion: the setting would be accepted and ignored.
+    with pytest.raises(ValueError) as info:
+        build_config("spread", "qmix_mlp", overrides={"flicker_fusion": {"train_draw": "step"}})
+    msg = str(info.value)
+    assert "sets ['train_draw']" in msg and "method 'qmix_mlp' has no FlickerFusion" in msg and "'ff_mlp'" in msg
+    assert build_config("spread", "qmix_mlp", overrides={"flicker_fusion": {"enabled": False}}).ff_layout() is None
+
+
+def test_unknown_or_ignored_set_fails_before_ray(
+    train: ModuleType, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    err = refused(train, capsys, [*BASE, "--out", str(tmp_path / "o"), "--set", "lrr=1e-3"])
+    assert "override 'lrr'" in err and "allowed:" in err
+    err = refused(train, capsys, [*BASE, "--out", str(tmp_path / "o"), "--set", "rnn_hidden_dim=100000"])
+    assert "QMIXConfig.rnn_hidden_dim=100000" in err and "[1, 4096]" in err
+    err = refused(train, capsys, [*BASE, "--set", "flicker_fusion={train_draw: step}", "--out", str(tmp_path / "o")])
+    assert "has no FlickerFusion" in err
+    assert not (tmp_path / "o").exists()
+
+
+class _RestoresWithPickle:
+    """Stands for the algorithm on resume: restores as RLlib does, by unpickling the learner's state file."""
+
+    def restore_from_path(self, path: str) -> None:
+        with open(Path(path) / "learner_group" / "learner" / "state.pkl", "rb") as f:
+            pickle.load(f)
+
+
+def test_resume_from_a_truncated_state_file_names_the_file(tmp_path: Path) -> None:
+    ckpt = tmp_path / CHECKPOINT_DIR
+    state = ckpt / "learner_group" / "learner" / "state.pkl"
+    state.parent.mkdir(parents=True)
+    state.write_bytes(pickle.dumps({"weights": list(range(1000))})[:100])  # truncated, as by a full disk
+    (ckpt / "metadata.json").write_text("{}")
+    run_state = {"total_env_steps": 400, "test_interval": 200, "eval_domains": ["in_domain"], "spec": None}
+    run_state |= {"rows": [], "env_steps": 200, "next_test": 400, "finished": False, "wall_s": 1.0}
+    (ckpt / RUN_STATE).write_text(json.dumps(run_state))
+    config = build_config("spread", "qmix_mlp")
+    with pytest.raises(ValueError) as info:  # RLlib's own error: UnpicklingError, naming no file
+        run(config, total_env_steps=400, test_interval=200, out_dir=tmp_path, resume=True, algo=_RestoresWithPickle())
+    msg = str(info.value)
+    assert f"cannot restore checkpoint {str(ckpt)!r}" in msg and f"{state} (UnpicklingError" in msg, msg
+    assert "metadata.json" not in msg  # the readable files are not blamed
 
 
 def test_refil_weight_may_be_varied_within_refil() -> None:

@@ -15,6 +15,7 @@ import pandas as pd
 from rllib_ff.benchmark.plan import EVAL_DOMAINS, FINAL_EVAL, OOD_DOMAINS, Plan, benchmark_label, run_dir
 from rllib_ff.benchmark.plots import plot_boxplot, plot_curves, plot_uncertainty
 from rllib_ff.benchmark.stats import BOOTSTRAP_RESAMPLES, difference_summary, iqm_summary, seed_summary
+from rllib_ff.configs import is_int
 from rllib_ff.metrics import ENV_STEPS
 
 RESULTS_CSV = "results.csv"
@@ -126,19 +127,63 @@ def parse_markdown_table(text: str) -> pd.DataFrame:
     return pd.DataFrame([r[1:] for r in clean], index=[r[0] for r in clean], columns=header[1:])
 
 
+def _is_number(x: object) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def read_final_eval(path: Path) -> dict:
+    """A run's ``final_eval.json``: ``{"seed": int, "returns": {<domain>: [number, ...]}}`` with every
+    domain of ``EVAL_DOMAINS``; ``ValueError`` naming the file and what is wrong (truncated JSON, a
+    missing domain, a non-number)."""
+    try:
+        done = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: not readable JSON ({type(e).__name__}: {e})") from e
+    returns = done.get("returns") if isinstance(done, dict) else None
+    if not isinstance(returns, dict) or not is_int(done.get("seed")):
+        raise ValueError(f"{path}: expected keys 'seed' (an int) and 'returns' (a mapping of domain to returns)")
+    for d in EVAL_DOMAINS:
+        r = returns.get(d)
+        if not isinstance(r, list) or not r or not all(map(_is_number, r)):
+            raise ValueError(f"{path}: returns.{d} must be a non-empty list of numbers, got {r!r}")
+    return done
+
+
+def read_eval_csv(path: Path, columns: Sequence[str]) -> pd.DataFrame:
+    """A run's ``eval.csv`` with every one of ``columns`` it has numeric (``env_steps`` required);
+    ``ValueError`` naming the file, and the line for a value that is missing or not a number."""
+    try:
+        ev = pd.read_csv(path)
+    except (OSError, ValueError) as e:  # pandas' ParserError and EmptyDataError are ValueErrors
+        raise ValueError(f"{path}: not a readable CSV ({type(e).__name__}: {e})") from e
+    if ENV_STEPS not in ev or ev.empty:
+        raise ValueError(f"{path}: no {ENV_STEPS!r} column or no rows; columns: {list(ev.columns)}")
+    for col in [c for c in columns if c in ev]:
+        values = pd.to_numeric(ev[col], errors="coerce")
+        bad = np.flatnonzero(values.isna().to_numpy())  # the evaluation writes every one of these columns
+        if bad.size:
+            i = int(bad[0])
+            raise ValueError(f"{path}: line {i + 2}: {col}={ev[col].iloc[i]!r} is missing or not a number")
+        ev[col] = values
+    return ev
+
+
 def collect(plan: Plan, bench_dir: Path) -> tuple[pd.DataFrame, pd.DataFrame, list[str]]:
-    """``(results, curves, missing)`` from the run folders (frames as ``results.csv`` / ``curves.csv``)."""
+    """``(results, curves, missing)`` from the run folders (frames as ``results.csv`` / ``curves.csv``);
+    a damaged ``final_eval.json`` or ``eval.csv`` is a ``ValueError`` naming the file
+    (:func:`read_final_eval`, :func:`read_eval_csv`)."""
     from rllib_ff.experiment import EVAL_CSV, domain_columns
 
     results, curves, missing = [], [], []
+    columns = [ENV_STEPS, *(c for d in EVAL_DOMAINS for c in domain_columns(d))]
     for env, method, seed in plan.runs():
         out = run_dir(bench_dir, env, method, seed)
         path = out / FINAL_EVAL
         if not path.exists() or not (out / EVAL_CSV).exists():
             missing.append(f"{env}/{method}/seed{seed}")
             continue
-        done = json.loads(path.read_text())
-        ev = pd.read_csv(out / EVAL_CSV)
+        done = read_final_eval(path)
+        ev = read_eval_csv(out / EVAL_CSV, columns)
         env_steps = int(ev[ENV_STEPS].iloc[-1])
         for d in EVAL_DOMAINS:
             for i, r in enumerate(done["returns"][d]):
