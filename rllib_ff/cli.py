@@ -30,3 +30,16 @@ def int_at_least(minimum: int) -> Callable[[str], int]:
 positive_int = int_at_least(1)
 #: ``type=`` for seeds and counts that may be zero (env runners, retries).
 non_negative_int = int_at_least(0)
+
+
+def output_path(value: str) -> str:
+    """An argparse ``type`` for ``--out``: any path but the empty (or blank) string, which would
+    silently mean the current folder."""
+    if not value.strip():
+        raise argparse.ArgumentTypeError(
+            f"expected a path, got {value!r} (an empty --out would write into the current folder; give '.' for that)"
+        )
+    return value
+
+
+output_path.__name__ = "path"

@@ -7,8 +7,8 @@ Each domain runs ``--episodes`` episodes with ``rllib_ff.evaluate`` (the agent R
 the evaluation entry window, episode ``i`` reset with seed ``seed + i``; without ``--seed``, the
 default of ``rllib_ff.evaluate`` and of QMIX's ``algo.evaluate()``: the checkpoint's training seed
 + 10000). Prints one row per domain (team return mean +- std, min, max, episodes, parameters) and
-writes ``--out`` atomically (temp file + rename) as JSON.
-The parameter column is the agent network's parameter count: one
+writes ``--out`` atomically (temp file + rename) as JSON; an ``--out`` that cannot be written is
+refused before any episode is played. The parameter column is the agent network's parameter count: one
 module for every domain, so it is equal across domains (plain QMIX-MLP and the "without DA"
 FlickerFusion-MLP read every capacity slot, FlickerFusion-MLP ``N_train`` rows per type, so their
 counts differ). ``--dropout`` (default
@@ -40,7 +40,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import mpev2
 
-from rllib_ff.cli import non_negative_int, positive_int
+from rllib_ff.cli import non_negative_int, output_path, positive_int
 from rllib_ff.evaluation import (
     EvalResult,
     PairedDifference,
@@ -49,7 +49,7 @@ from rllib_ff.evaluation import (
     load_trained_agent,
     paired_difference,
 )
-from rllib_ff.experiment import atomic_write_text
+from rllib_ff.experiment import atomic_write_text, check_writable_dir
 
 HEADER = ("domain", "team return mean +- std", "min", "max", "episodes", "parameters")
 
@@ -83,6 +83,14 @@ DROPOUT_CHOICES = ("none", *DROPOUT_RULES)
 def no_dropout(obs: dict[str, Any], rng: Any) -> dict[str, Any]:
     """``--dropout none``: the observations as the env gives them."""
     return obs
+
+
+def check_writable_file(path: Path) -> None:
+    """``ValueError`` unless ``path`` can be written as a file: not a directory, and its folder is, or
+    can be created as, a writable directory (checked before any episode is played)."""
+    if path.is_dir():
+        raise ValueError(f"{path} is a directory; give a file path, e.g. {path / 'results.json'}")
+    check_writable_dir(path.parent)
 
 
 def format_table(results: list[EvalResult]) -> str:
@@ -130,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
         help="episode i of every domain is reset with seed + i (default: the checkpoint's training seed + 10000, "
         "as algo.evaluate())",
     )
-    p.add_argument("--out", default=None, help="JSON file to write (optional)")
+    p.add_argument("--out", type=output_path, default=None, help="JSON file to write (optional)")
     p.add_argument(
         "--dropout",
         choices=DROPOUT_CHOICES,
@@ -146,6 +154,11 @@ def main(argv: list[str] | None = None) -> int:
         help="also play the uniform-random team on the same episodes and print the paired difference",
     )
     args = p.parse_args(argv)
+    if args.out is not None:
+        try:
+            check_writable_file(Path(args.out))
+        except ValueError as e:
+            p.error(f"--out: {e}")
     try:  # every piece evaluation needs, read once before any episode runs
         agent = load_trained_agent(args.checkpoint)
         results = [

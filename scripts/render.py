@@ -7,7 +7,8 @@
 With ``--checkpoint`` the trained team acts greedily (``rllib_ff``); otherwise a random or
 heuristic policy.
 Uses the evaluation entry window (entities enter in ``[10, t_max - 10)``) unless
-``--train-window``. Entities that entered mid-episode are drawn with a black ring.
+``--train-window``. ``--fps``: 1 to 100 for a ``.gif`` (its frame delays are whole hundredths of a
+second), any int >= 1 for an ``.mp4``. Entities that entered mid-episode are drawn with a black ring.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "envs"))  # run fro
 import mpev2
 from mpev2.demo import rollout_frames
 from mpev2.heuristics import POLICIES
-from mpev2.render import write_animation
+from mpev2.render import MAX_GIF_FPS, write_animation
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -32,12 +33,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--policy", default="random", choices=POLICIES)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--train-window", action="store_true", help="entry steps from [0, t_max)")
-    p.add_argument("--fps", type=int, default=10)
+    p.add_argument("--fps", type=int, default=10, help=f"frames per second, 1 to {MAX_GIF_FPS} for a .gif")
     p.add_argument("--checkpoint", default=None, help="an rllib_ff checkpoint: render the trained team")
     args = p.parse_args(argv)
     # Checked here rather than with rllib_ff.cli's types: a random rollout needs no rllib_ff (nor Ray).
     if args.fps < 1:
         p.error(f"--fps must be an int >= 1, got {args.fps}")
+    if args.out.lower().endswith(".gif") and args.fps > MAX_GIF_FPS:
+        p.error(
+            f"--fps must be an int in [1, {MAX_GIF_FPS}] for a .gif, got {args.fps} (GIF frame delays are whole "
+            "hundredths of a second)"
+        )
     if args.seed < 0:
         p.error(f"--seed must be an int >= 0, got {args.seed}")
     if not args.out.lower().endswith((".gif", ".mp4")):

@@ -29,7 +29,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import mpev2
 
-from rllib_ff.cli import non_negative_int, positive_int
+from rllib_ff.cli import non_negative_int, output_path, positive_int
 from rllib_ff.configs import METHODS, load_defaults, parse_set_items
 from rllib_ff.experiment import (
     CHECKPOINT_DIR,
@@ -52,7 +52,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--method", required=True, choices=list(METHODS))
     p.add_argument("--steps", type=positive_int, default=None, help="env-step budget (default: the env's budget)")
     p.add_argument("--seed", type=non_negative_int, default=0)
-    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--out", required=True, type=output_path, help="output directory (not empty)")
     p.add_argument("--test-interval", type=positive_int, default=None, help="env steps between evaluations")
     p.add_argument("--num-env-runners", type=non_negative_int, default=1)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a QMIXConfig field")

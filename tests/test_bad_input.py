@@ -46,6 +46,20 @@ def test_write_animation_refuses_bad_fps(tmp_path: Path, fps: object) -> None:
     assert not list(tmp_path.iterdir())
 
 
+def test_gif_fps_above_100_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # A GIF's frame delay is a whole number of hundredths of a second: 100000 fps used to write delay 0.
+    frames = [np.zeros((4, 4, 3), np.uint8)] * 2
+    with pytest.raises(ValueError, match=r"fps must be an int in \[1, 100\] for a \.gif, got 101"):
+        write_animation(frames, tmp_path / "x.gif", fps=101)
+    assert write_animation(frames, tmp_path / "x.gif", fps=100).is_file()
+    with pytest.raises(SystemExit) as info:
+        load_script("render").main(["--env", "spread", "--out", str(tmp_path / "y.gif"), "--fps", "100000"])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert "--fps must be an int in [1, 100] for a .gif, got 100000" in err
+    assert not (tmp_path / "y.gif").exists()
+
+
 @pytest.mark.parametrize(("flag", "value"), [("--fps", "0"), ("--seed", "-1")])
 def test_render_script_refuses_bad_counts(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], flag: str, value: str
@@ -78,6 +92,24 @@ def test_evaluate_script_refuses_bad_counts(capsys: pytest.CaptureFixture[str], 
         evaluate.main(["--checkpoint", "nowhere", "--env", "spread", flag, value])
     assert info.value.code == 2
     assert flag in capsys.readouterr().err
+
+
+def test_evaluate_script_refuses_an_unwritable_out_before_any_episode(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # "nowhere" is no checkpoint: the --out error shows that --out is checked before anything is loaded or played.
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    for out, words in (
+        (blocker / "r.json", [f"--out: output directory {blocker}", "not a directory"]),
+        (tmp_path, ["--out:", "is a directory"]),
+        ("", ["--out", "expected a path, got ''"]),
+    ):
+        with pytest.raises(SystemExit) as info:
+            load_script("evaluate").main(["--checkpoint", "nowhere", "--env", "spread", "--out", str(out)])
+        assert info.value.code == 2
+        err = capsys.readouterr().err
+        assert all(w in err for w in words) and "--checkpoint" not in err.splitlines()[-1], err
 
 
 def _report_plan_and_run(tmp_path: Path):

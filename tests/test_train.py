@@ -149,6 +149,11 @@ def test_unknown_or_ignored_set_fails_before_ray(
     assert not (tmp_path / "o").exists()
 
 
+def test_empty_out_is_refused(train: ModuleType, capsys: pytest.CaptureFixture[str]) -> None:
+    err = refused(train, capsys, [*BASE, "--out", ""])  # used to train into the current folder
+    assert "--out" in err and "expected a path, got ''" in err
+
+
 class _RestoresWithPickle:
     """Stands for the algorithm on resume: restores as RLlib does, by unpickling the learner's state file."""
 

@@ -5,6 +5,10 @@ Frames are drawn with numpy only (no display, no pygame): a white canvas showing
 ``[-B, B]^2`` as a grey square, every present entity as a disc coloured by its type, and a
 black ring around entities that entered mid-episode (thick for the first 10 steps after
 entering). A bar along the top shows the episode's progress ``t / t_max``.
+
+:func:`write_animation` takes ``fps`` as an int ``>= 1``; a ``.gif`` at most :data:`MAX_GIF_FPS`:
+GIF frame delays are whole hundredths of a second (Pillow writes ``int(1000 / fps)`` ms truncated
+to them), so above 100 fps the delay would be 0, which viewers replace by a default of their own.
 """
 
 from __future__ import annotations
@@ -22,6 +26,8 @@ from mpev2.fileio import atomic_file
 PALETTE = np.array([[52, 101, 164], [204, 0, 0], [78, 154, 6], [237, 160, 0]], dtype=np.uint8)
 VIEW = 1.25  # visible half-width in units of B
 FRESH_STEPS = 10
+#: The fastest frame rate a GIF can hold: its frame delay is a whole number of hundredths of a second.
+MAX_GIF_FPS = 100
 
 
 def render_world(world: World, scenario: Scenario, *, size: int = 400) -> np.ndarray:
@@ -66,6 +72,11 @@ def write_animation(frames: Sequence[np.ndarray], path: str | os.PathLike, *, fp
         raise ValueError("No frames to write")
     if isinstance(fps, bool) or not isinstance(fps, int) or fps < 1:
         raise ValueError(f"fps must be an int >= 1 (frames per second), got {fps!r}")
+    if suffix == ".gif" and fps > MAX_GIF_FPS:
+        raise ValueError(
+            f"fps must be an int in [1, {MAX_GIF_FPS}] for a .gif, got {fps!r}: GIF frame delays are whole "
+            "hundredths of a second, so a faster frame rate would be written as delay 0"
+        )
     with atomic_file(path, suffix=suffix) as tmp:
         if suffix == ".gif":
             from PIL import Image
