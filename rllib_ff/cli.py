@@ -7,6 +7,7 @@ names the flag and the allowed values, before Ray or any model starts.
 from __future__ import annotations
 
 import argparse
+import math
 from collections.abc import Callable
 
 
@@ -43,3 +44,17 @@ def output_path(value: str) -> str:
 
 
 output_path.__name__ = "path"
+
+
+def non_negative_float(value: str) -> float:
+    """An argparse ``type``: a finite float ``>= 0`` (e.g. ``--num-gpus-per-learner 0.5``)."""
+    try:
+        x = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {value!r}") from None
+    if not math.isfinite(x) or x < 0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {value!r}")
+    return x
+
+
+non_negative_float.__name__ = "number >= 0"

@@ -130,8 +130,13 @@ def build_config(
     seed: int = 0,
     overrides: Mapping[str, Any] | None = None,
     num_env_runners: int = 1,
+    num_gpus_per_learner: float = 0,
 ) -> QMIXConfig:
-    """QMIXConfig for MPEv2 ``env`` and ``method`` (``rllib_ff.configs.METHODS``)."""
+    """QMIXConfig for MPEv2 ``env`` and ``method`` (``rllib_ff.configs.METHODS``).
+
+    ``num_gpus_per_learner`` is RLlib's: the (one, local) learner trains on a GPU when it is > 0
+    (fractions share a GPU between trials); a resource choice, not a setting of the method.
+    """
     import rllib_ff  # noqa: F401 - registers the mpev2/<env> ids
 
     overrides = check_overrides(method, overrides)
@@ -157,6 +162,7 @@ def build_config(
         QMIXConfig()
         .environment(f"mpev2/{env}", env_config={"domain": "in_domain"})
         .env_runners(num_env_runners=num_env_runners, **runner)
+        .learners(num_gpus_per_learner=num_gpus_per_learner)
         .training(**values)
         .flicker_fusion(**ff)
         .evaluation(evaluation_duration=test_episodes)

@@ -63,11 +63,14 @@ class RecurrentModulePolicy:
     started, when it first appears at the episode's step ``t``, from ``get_initial_state()`` (at
     ``t = 0``, or for a module without the ``absent_agents`` rule of
     :mod:`rllib_ff.modules.absent_agents`) or from that rule's
-    :func:`~rllib_ff.modules.absent_agents.entry_state` ``(module, t)``, as on the training runners."""
+    :func:`~rllib_ff.modules.absent_agents.entry_state` ``(module, t)``, as on the training runners.
+    Observations and states go to the device of the module's parameters (QMIX evaluates on its
+    learner's module, which may be on a GPU); the actions come back as Python ints."""
 
     def __init__(self, module: Any) -> None:
         self.module = module
-        self._init = {k: torch.as_tensor(v) for k, v in module.get_initial_state().items()}
+        self._device = next((p.device for p in module.parameters()), torch.device("cpu"))
+        self._init = {k: torch.as_tensor(v, device=self._device) for k, v in module.get_initial_state().items()}
         self._state: dict[Any, dict[str, torch.Tensor]] = {}
         self._t = 0
         self._entry = hasattr(module, "nets") and absent_agents_rule(module.model_config) != ABSENT_AGENTS[0]
@@ -79,10 +82,10 @@ class RecurrentModulePolicy:
     def act(self, agent_ids: Sequence[Any], obs: Mapping[str, np.ndarray]) -> list[int]:
         init = self._init
         if self._entry and self._t > 0 and any(a not in self._state for a in agent_ids):
-            init = {k: torch.as_tensor(v) for k, v in entry_state(self.module, self._t).items()}
+            init = {k: torch.as_tensor(v, device=self._device) for k, v in entry_state(self.module, self._t).items()}
         self._t += 1
         batch = {
-            Columns.OBS: {k: torch.from_numpy(np.asarray(v)).unsqueeze(1) for k, v in obs.items()},
+            Columns.OBS: {k: torch.from_numpy(np.asarray(v)).unsqueeze(1).to(self._device) for k, v in obs.items()},
             Columns.STATE_IN: {
                 k: torch.stack([self._state.get(a, {}).get(k, init[k]) for a in agent_ids]) for k in init
             },

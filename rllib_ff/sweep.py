@@ -16,9 +16,12 @@ A trial (:func:`qmix_trial`):
 - stops at ``budget.total_env_steps`` env steps. A trial whose checkpoint already reached the
   budget reports that checkpoint's metrics again and returns without training.
 
-Resources: one trial = the trial process (learner, 1 CPU) + ``num_env_runners`` env runners
-(1 CPU each), requested as one placement group, so on a Ray cluster (``RAY_ADDRESS``) Tune runs as
-many trials at once as the nodes fit and places them on any node. Failures are retried
+Resources (:func:`trial_resources`): one trial = the trial process (learner, 1 CPU, and
+``num_gpus_per_learner`` GPUs: RLlib's ``num_gpus_per_learner``, the learner then trains on the
+GPU) + ``num_env_runners`` env runners (1 CPU each), requested as one placement group, so on a Ray
+cluster (``RAY_ADDRESS``) Tune runs as many trials at once as the nodes fit and places them on any
+node; the benchmark's trials (:mod:`rllib_ff.benchmark.trials`) request the same. A restored sweep
+must be given the same two numbers (its trials' configs keep the first ones). Failures are retried
 (``FailureConfig(max_failures=...)``) from the trial's latest checkpoint. Resuming (``--resume``)
 keeps the trials Tune's saved experiment state records as finished and continues the others from
 the checkpoint recorded there; Tune saves that state at least every 10 s and after every
@@ -75,13 +78,16 @@ def smoke_config(cfg: SweepConfig) -> SweepConfig:
     return replace(cfg, budget=dict(SMOKE_BUDGET), fixed=fixed, num_samples=min(cfg.num_samples, SMOKE_SAMPLES))
 
 
-def trial_context(cfg: SweepConfig, *, seed: int, num_env_runners: int) -> dict[str, Any]:
+def trial_context(
+    cfg: SweepConfig, *, seed: int, num_env_runners: int, num_gpus_per_learner: float = 0
+) -> dict[str, Any]:
     """The JSON-able part of a trial's parameters that every trial shares."""
     return {
         "env": cfg.env,
         "method": cfg.method,
         "seed": int(seed),
         "num_env_runners": int(num_env_runners),
+        "num_gpus_per_learner": float(num_gpus_per_learner),
         "budget": dict(cfg.budget),
         "fixed": dict(cfg.fixed),
         "eval_domains": list(cfg.eval_domains()),
@@ -114,7 +120,12 @@ def qmix_trial(params: Mapping[str, Any]) -> None:
     budget = ctx["budget"]
     overrides = {**ctx["fixed"], **sampled}
     config = build_config(
-        ctx["env"], ctx["method"], seed=ctx["seed"], overrides=overrides, num_env_runners=ctx["num_env_runners"]
+        ctx["env"],
+        ctx["method"],
+        seed=ctx["seed"],
+        overrides=overrides,
+        num_env_runners=ctx["num_env_runners"],
+        num_gpus_per_learner=ctx.get("num_gpus_per_learner", 0),  # absent in sweeps saved before the option
     )
     config = config.evaluation(evaluation_duration=budget["test_episodes"])
     out = Path(tempfile.mkdtemp(prefix="qmix_trial_"))  # the run's folder; Tune keeps the copies it reports
@@ -147,18 +158,21 @@ def qmix_trial(params: Mapping[str, Any]) -> None:
         shutil.rmtree(out, ignore_errors=True)
 
 
-def trial_resources(*, num_env_runners: int) -> Any:
-    """One placement group per trial: the trial (learner) plus its env runners, 1 CPU each."""
+def trial_resources(*, num_env_runners: int, num_gpus_per_learner: float = 0) -> Any:
+    """One placement group per trial: the trial (learner: 1 CPU, plus ``num_gpus_per_learner`` GPUs)
+    and its env runners (1 CPU each)."""
     from ray import tune
 
-    bundles = [{"CPU": 1}] + [{"CPU": 1}] * num_env_runners
+    learner = {"CPU": 1, **({"GPU": float(num_gpus_per_learner)} if num_gpus_per_learner else {})}
+    bundles = [learner] + [{"CPU": 1}] * num_env_runners
     return tune.PlacementGroupFactory(bundles, strategy="PACK")
 
 
-def _trainable(num_env_runners: int) -> Any:
+def _trainable(num_env_runners: int, num_gpus_per_learner: float) -> Any:
     from ray import tune
 
-    return tune.with_resources(qmix_trial, trial_resources(num_env_runners=num_env_runners))
+    resources = trial_resources(num_env_runners=num_env_runners, num_gpus_per_learner=num_gpus_per_learner)
+    return tune.with_resources(qmix_trial, resources)
 
 
 def _run_config(cfg: SweepConfig, *, storage: str | os.PathLike, name: str, max_failures: int, verbose: int) -> Any:
@@ -188,6 +202,7 @@ def make_tuner(
     name: str,
     seed: int = 0,
     num_env_runners: int = 1,
+    num_gpus_per_learner: float = 0,
     max_failures: int = 2,
     max_concurrent_trials: int | None = None,
     verbose: int = 1,
@@ -195,9 +210,10 @@ def make_tuner(
     """A Tuner for ``cfg``: ``num_samples`` trials of :func:`qmix_trial` (see the module docstring)."""
     from ray import tune
 
-    param_space = {**cfg.param_space(), SWEEP_CONTEXT: trial_context(cfg, seed=seed, num_env_runners=num_env_runners)}
+    ctx = trial_context(cfg, seed=seed, num_env_runners=num_env_runners, num_gpus_per_learner=num_gpus_per_learner)
+    param_space = {**cfg.param_space(), SWEEP_CONTEXT: ctx}
     return tune.Tuner(
-        _trainable(num_env_runners),
+        _trainable(num_env_runners, num_gpus_per_learner),
         param_space=param_space,
         tune_config=tune.TuneConfig(
             metric=cfg.metric,
@@ -209,30 +225,37 @@ def make_tuner(
     )
 
 
-def restore_tuner(path: str | os.PathLike, *, num_env_runners: int = 1) -> Any:
+def restore_tuner(path: str | os.PathLike, *, num_env_runners: int = 1, num_gpus_per_learner: float = 0) -> Any:
     """Continue the sweep stored at ``path``: finished trials are kept, unfinished ones resume from
     their latest checkpoint, errored ones too (``resume_errored``)."""
     from ray import tune
 
     return tune.Tuner.restore(
         str(Path(path).resolve()),
-        trainable=_trainable(num_env_runners),
+        trainable=_trainable(num_env_runners, num_gpus_per_learner),
         resume_unfinished=True,
         resume_errored=True,
     )
 
 
-def check_resources(*, num_env_runners: int) -> None:
+def check_resources(*, num_env_runners: int, num_gpus_per_learner: float = 0) -> None:
     """``ValueError`` if the running Ray cluster cannot place even one trial (it would wait forever)."""
     import ray
 
     need = 1 + num_env_runners
-    have = ray.cluster_resources().get("CPU", 0.0)
+    resources = ray.cluster_resources()
+    have = resources.get("CPU", 0.0)
     if have < need:
         raise ValueError(
             f"each trial needs {need} CPUs (1 for the trial's learner + {num_env_runners} env runner(s), one "
             f"placement group) but the Ray cluster has {have:g}: give Ray more CPUs (--num-cpus) or use fewer "
             "--num-env-runners"
+        )
+    gpus = resources.get("GPU", 0.0)
+    if gpus < num_gpus_per_learner:
+        raise ValueError(
+            f"each trial's learner needs {num_gpus_per_learner:g} GPU(s) (--num-gpus-per-learner) but the Ray "
+            f"cluster has {gpus:g}: use --num-gpus-per-learner 0 (the CPU) or a cluster with GPUs"
         )
 
 

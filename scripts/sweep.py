@@ -2,18 +2,21 @@
 
     python scripts/sweep.py tune_configs/spread/ff_mlp.yaml [--smoke] [--resume]
         [--storage results/sweeps] [--name NAME] [--metric eval_team_return_mean] [--seed 0]
-        [--num-env-runners 1] [--max-failures 2] [--max-concurrent N]
+        [--num-env-runners 1] [--num-gpus-per-learner 0] [--max-failures 2] [--max-concurrent N]
 
 Trials, reports and checkpoints are described in ``rllib_ff.sweep``. The experiment lives in
 ``<storage>/<name>`` (default name ``<env>_<method>``, ``_smoke`` appended with ``--smoke``):
 Tune's experiment state, and per trial ``progress.csv``, ``result.json``, TensorBoard event
 files and its latest checkpoints. ``--resume`` continues an interrupted sweep there: finished
-trials are kept, unfinished ones continue from their latest checkpoint. Starting a sweep whose
-directory already exists without ``--resume`` is refused (nothing is overwritten).
+trials are kept, unfinished ones continue from their latest checkpoint (give it the first start's
+``--num-env-runners`` and ``--num-gpus-per-learner``). Starting a sweep whose directory already
+exists without ``--resume`` is refused (nothing is overwritten).
 
 Local runs start Ray with ``--num-cpus`` CPUs (default: all); with ``RAY_ADDRESS`` set the sweep
-runs on that Ray cluster, trials spread over its nodes. Prints a progress table while running and
-the trials ranked by ``--metric`` at the end (also written to ``<storage>/<name>/summary.json``).
+runs on that Ray cluster, trials spread over its nodes. ``--num-gpus-per-learner`` puts each
+trial's learner on that many GPUs (RLlib's ``num_gpus_per_learner``; fractions share one GPU).
+Prints a progress table while running and the trials ranked by ``--metric`` at the end (also
+written to ``<storage>/<name>/summary.json``).
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from rllib_ff.cli import non_negative_int, positive_int
+from rllib_ff.cli import non_negative_float, non_negative_int, positive_int
 from rllib_ff.configs import METRICS, load_sweep_config
 from rllib_ff.experiment import atomic_write_text, init_ray
 from rllib_ff.sweep import check_resources, make_tuner, restore_tuner, smoke_config, summarize
@@ -43,6 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--metric", default=None, choices=METRICS, help="tuning metric (default: the config's)")
     p.add_argument("--seed", type=non_negative_int, default=0, help="training seed of every trial")
     p.add_argument("--num-env-runners", type=non_negative_int, default=1)
+    p.add_argument("--num-gpus-per-learner", type=non_negative_float, default=0.0, help="GPUs of each trial's learner")
     p.add_argument("--num-cpus", type=positive_int, default=None, help="local Ray CPUs (ignored with RAY_ADDRESS)")
     p.add_argument("--max-failures", type=non_negative_int, default=2, help="retries per trial from its checkpoint")
     p.add_argument("--max-concurrent", type=positive_int, default=None, help="trials at once (default: as fit)")
@@ -66,13 +70,15 @@ def main(argv: list[str] | None = None) -> int:
 
     init_ray(num_cpus=args.num_cpus)
     try:
-        check_resources(num_env_runners=args.num_env_runners)
+        check_resources(num_env_runners=args.num_env_runners, num_gpus_per_learner=args.num_gpus_per_learner)
     except ValueError as err:
         ray.shutdown()
         raise SystemExit(f"sweep.py: {err}") from None
     try:
         if args.resume:
-            tuner = restore_tuner(experiment, num_env_runners=args.num_env_runners)
+            tuner = restore_tuner(
+                experiment, num_env_runners=args.num_env_runners, num_gpus_per_learner=args.num_gpus_per_learner
+            )
         else:
             tuner = make_tuner(
                 cfg,
@@ -80,6 +86,7 @@ def main(argv: list[str] | None = None) -> int:
                 name=name,
                 seed=args.seed,
                 num_env_runners=args.num_env_runners,
+                num_gpus_per_learner=args.num_gpus_per_learner,
                 max_failures=args.max_failures,
                 max_concurrent_trials=args.max_concurrent,
             )

@@ -14,6 +14,10 @@ and exits with 130 / 143. ``--resume`` continues the run in ``--out`` from its l
 (env steps, epsilon, target-network clock, evaluation rows); the arguments must be the same as
 the run's first start, else it is refused with the differences. An ``--out`` holding a run is
 refused without ``--resume``. Exit codes: 0 done, 1 error, 2 bad arguments, 130/143 interrupted.
+
+``--num-gpus-per-learner 1`` trains the learner (in this process) on the GPU (RLlib's
+``num_gpus_per_learner``); refused when torch sees no CUDA device. Env runners and evaluation
+episodes stay on CPUs; a resource choice, so ``--resume`` may change it.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import mpev2
 
-from rllib_ff.cli import non_negative_int, output_path, positive_int
+from rllib_ff.cli import non_negative_float, non_negative_int, output_path, positive_int
 from rllib_ff.configs import METHODS, load_defaults, parse_set_items
 from rllib_ff.experiment import (
     CHECKPOINT_DIR,
@@ -55,6 +59,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, type=output_path, help="output directory (not empty)")
     p.add_argument("--test-interval", type=positive_int, default=None, help="env steps between evaluations")
     p.add_argument("--num-env-runners", type=non_negative_int, default=1)
+    p.add_argument("--num-gpus-per-learner", type=non_negative_float, default=0.0, help="GPUs of the learner")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a QMIXConfig field")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     return p
@@ -69,6 +74,14 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--out {out} already holds a run: continue it with --resume, or choose another --out")
     if args.resume and not (out / CHECKPOINT_DIR).is_dir():
         p.error(f"--resume: {out / CHECKPOINT_DIR} does not exist (nothing to continue)")
+    if args.num_gpus_per_learner > 0:
+        import torch
+
+        if not torch.cuda.is_available():
+            p.error(
+                f"--num-gpus-per-learner {args.num_gpus_per_learner:g}: torch sees no CUDA device here "
+                f"(torch {torch.__version__}, CUDA build {torch.version.cuda}); allowed without one: 0"
+            )
     try:
         check_writable_dir(out)
         overrides = parse_set_items(args.set)
@@ -76,7 +89,12 @@ def main(argv: list[str] | None = None) -> int:
         steps = args.steps or budget["total_env_steps"]
         interval = args.test_interval or budget["test_interval"]
         config = build_config(
-            args.env, args.method, seed=args.seed, overrides=overrides, num_env_runners=args.num_env_runners
+            args.env,
+            args.method,
+            seed=args.seed,
+            overrides=overrides,
+            num_env_runners=args.num_env_runners,
+            num_gpus_per_learner=args.num_gpus_per_learner,
         )
         config.validate()  # before Ray starts: a bad --set fails in a second, naming the field
     except ValueError as e:

@@ -55,13 +55,14 @@ def entry_state(module: Any, t: int) -> dict[str, torch.Tensor]:
     (key,) = init
     space = module.observation_space
     n_rows, n_features = space[Keys.ENTITIES].shape
+    device = next(module.nets.parameters()).device  # a learner's module may be on a GPU
     with torch.no_grad():
         x = module.nets["encoder"](
-            torch.zeros(1, n_rows, n_features),
-            torch.zeros(1, n_rows, dtype=torch.bool),
-            torch.zeros(1, int(module.action_space.n)),
+            torch.zeros(1, n_rows, n_features, device=device),
+            torch.zeros(1, n_rows, dtype=torch.bool, device=device),
+            torch.zeros(1, int(module.action_space.n), device=device),
         )
-        h = init[key].reshape(1, -1).to(x.dtype)
+        h = init[key].reshape(1, -1).to(dtype=x.dtype, device=device)
         for _ in range(int(t)):
             h = module.nets["gru"](x, h)
     return {key: h[0]}
