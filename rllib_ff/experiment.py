@@ -224,6 +224,14 @@ def save_checkpoint(algo: Any, path: Path, *, run_state: Mapping[str, Any] | Non
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    swap_in_dir(tmp, path)
+    return path
+
+
+def swap_in_dir(tmp: Path, path: Path) -> None:
+    """Put the complete directory ``tmp`` (made beside ``path``) in place of ``path`` by renames:
+    a crash leaves either the old or the new directory at ``path`` (or, between the two renames,
+    the old one at ``.<name>.old``), never half of one."""
     os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp creates 0700
     old = None
     if path.exists():
@@ -233,7 +241,6 @@ def save_checkpoint(algo: Any, path: Path, *, run_state: Mapping[str, Any] | Non
     os.replace(tmp, path)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
-    return path
 
 
 def _rows_to_csv(rows: list[dict[str, Any]], fields: Sequence[str] = CSV_FIELDS) -> str:

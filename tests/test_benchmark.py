@@ -3,9 +3,13 @@
 Unit tests on hand-made results (no training): the table's mean ± std over seeds, bold/underline
 placement with ties, the IQM against hand computations, the bootstrap CI, plan validation (every
 bad plan names the file and the field), the report writer on fake run folders and the points of
-``uncertainty.png``. One end-to-end test (``slow`` and ``long``: about 30 s idle, 90 s on 2 busy
-CPUs) runs the real script on a tiny plan and recomputes ``table.md`` from ``results.csv`` with
-pandas.
+``uncertainty.png``. End to end (``long``), through Ray Tune, on one tiny plan (2 envs x 2 methods x
+1 seed, trained once by a module fixture on a 2-CPU Ray, one trial at a time): the real script's
+outputs, ``table.md`` recomputed from ``results.csv`` with pandas; a run killed mid-training trained
+again from its start (finished runs not scheduled, the same ``results.csv``); a failing run
+retried, then named with a non-zero exit while the other runs are kept; and on a two-node
+``ray.cluster_utils.Cluster`` two trials at once on different nodes, with the sequential run's
+``results.csv``. About 7 minutes on 2 CPUs busy with other training jobs.
 """
 
 from __future__ import annotations
@@ -373,22 +377,73 @@ def expected_table(results: pd.DataFrame, methods: list[str], envs: list[str]) -
     return pd.DataFrame([[cells[m, c] for c in cols] for m in methods], index=methods, columns=cols)
 
 
+#: The end-to-end plan: 2 envs x 2 methods x 1 seed, tiny networks, a few evaluation episodes.
+TINY_PLAN = {
+    "name": "tiny",
+    "envs": ["spread", "tag"],
+    "methods": ["qmix_mlp", "ff_mlp"],
+    "seeds": [0],
+    "budget": {"total_env_steps": 1000, "test_interval": 500, "test_episodes": 1},
+    "eval": {"episodes": 3, "seed": 50000},
+    "overrides": TINY_OVERRIDES,
+}
+
+
+def trial_records(bench: Path, plan: bm.Plan) -> dict[str, dict]:
+    """``trial.json`` of every run of ``plan`` under ``bench``, by run name."""
+    return {bm.run_name(*r): json.loads((bm.run_dir(bench, *r) / bm.TRIAL_RECORD).read_text()) for r in plan.runs()}
+
+
+def overlapping(records: dict[str, dict]) -> list[tuple[str, str]]:
+    """Pairs of runs whose trials ran at the same time (their [start, end] intervals overlap)."""
+    names = sorted(records)
+    return [
+        (a, b)
+        for i, a in enumerate(names)
+        for b in names[i + 1 :]
+        if records[a]["start"] < records[b]["end"] and records[b]["start"] < records[a]["end"]
+    ]
+
+
+def kill(out: Path) -> None:
+    """Make the finished run in ``out`` look killed mid-training: a periodic checkpoint that is not
+    finished, a partial ``eval.csv`` and no final evaluation."""
+    state_path = out / "checkpoint" / RUN_STATE
+    state = json.loads(state_path.read_text())
+    assert state["finished"] and is_finished(out)
+    state_path.write_text(json.dumps({**state, "finished": False, "rows": state["rows"][:1]}))
+    (out / bm.FINAL_EVAL).unlink()
+    fields = csv_fields(bm.EVAL_DOMAINS)
+    (out / EVAL_CSV).write_text(",".join(fields) + "\n" + ",".join(["0"] * len(fields)) + "\n")
+    assert not is_finished(out)
+
+
+@pytest.fixture(scope="module")
+def tiny_benchmark(ray_session: None, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """``(plan file, output root)`` of :data:`TINY_PLAN` trained by ``scripts/benchmark.py`` through
+    Tune on the module's 2-CPU Ray: one trial at a time. Tests that change runs work on a copy."""
+    root = tmp_path_factory.mktemp("tiny_benchmark")
+    plan_path = write_plan(root, TINY_PLAN)
+    assert load_script("benchmark").main([str(plan_path), "--out", str(root / "out")]) == 0
+    return plan_path, root / "out"
+
+
+def copy_benchmark(tiny_benchmark: tuple[Path, Path], tmp_path: Path) -> tuple[bm.Plan, Path, Path]:
+    """``(plan, output root, bench folder)``: a copy of the fixture's benchmark in ``tmp_path``."""
+    import shutil
+
+    plan_path, out = tiny_benchmark
+    shutil.copytree(out, tmp_path / "out")
+    return bm.load_plan(plan_path), tmp_path / "out", tmp_path / "out" / TINY_PLAN["name"]
+
+
 @pytest.mark.long
 @pytest.mark.slow
-def test_benchmark_end_to_end(ray_session: None, tmp_path: Path) -> None:
-    plan_data = {
-        "name": "tiny",
-        "envs": ["spread"],
-        "methods": ["qmix_mlp", "ff_mlp"],
-        "seeds": [0],
-        "budget": {"total_env_steps": 600, "test_interval": 300, "test_episodes": 2},
-        "eval": {"episodes": 3, "seed": 50000},
-        "overrides": TINY_OVERRIDES,
-    }
-    plan_path = write_plan(tmp_path, plan_data)
-    out = tmp_path / "out"
-    script = load_script("benchmark")
-    assert script.main([str(plan_path), "--out", str(out)]) == 0
+def test_benchmark_end_to_end(tiny_benchmark: tuple[Path, Path], tmp_path: Path) -> None:
+    """The script's outputs (report recomputed from ``results.csv``), one Tune trial at a time on 2
+    CPUs (from the trial records), and a second call that schedules nothing."""
+    plan_path, out = tiny_benchmark
+    plan = bm.load_plan(plan_path)
     bench = out / "tiny"
     for name in ("results.csv", "table.md", "iqm.md", "curves.png", "boxplot.png", "uncertainty.png"):
         assert (bench / name).is_file(), name
@@ -398,49 +453,163 @@ def test_benchmark_end_to_end(ray_session: None, tmp_path: Path) -> None:
             im.load()
     results = pd.read_csv(bench / "results.csv")
     assert set(results["domain"]) == set(mpev2.DOMAINS) and set(results["method"]) == {"qmix_mlp", "ff_mlp"}
-    assert len(results) == 2 * 3 * 3  # methods x domains x episodes
-    assert (results["env_steps"] >= 600).all()
+    assert len(results) == 2 * 2 * 3 * 3  # envs x methods x domains x episodes
+    assert not results.duplicated(["env", "domain", "method", "seed", "episode"]).any()
+    assert (results["env_steps"] >= 1000).all()
     table = bm.parse_markdown_table((bench / "table.md").read_text())
-    pd.testing.assert_frame_equal(table, expected_table(results, ["qmix_mlp", "ff_mlp"], ["spread"]))
+    pd.testing.assert_frame_equal(table, expected_table(results, ["qmix_mlp", "ff_mlp"], ["spread", "tag"]))
     # Periodic evaluation in every domain: the curves' raw data.
-    for method in ("qmix_mlp", "ff_mlp"):
-        ev = pd.read_csv(bm.run_dir(bench, "spread", method, 0) / EVAL_CSV)
+    for env, method, seed in plan.runs():
+        ev = pd.read_csv(bm.run_dir(bench, env, method, seed) / EVAL_CSV)
         assert list(ev.columns) == list(csv_fields(bm.EVAL_DOMAINS))
-        assert ev["env_steps"].iloc[0] == 0 and ev["env_steps"].iloc[-1] >= 600 and len(ev) == 3
+        assert ev["env_steps"].iloc[0] == 0 and ev["env_steps"].iloc[-1] >= 1000 and len(ev) == 3
         assert (ev["eval_in_domain_team_return_mean"] == ev["eval_team_return_mean"]).all()
-    # A second call trains nothing (the checkpoints exist) and reuses the final evaluations.
+    # Each run was a Tune trial; on 2 CPUs (a trial takes 2) they ran one after another.
+    records = trial_records(bench, plan)
+    assert all(r["trained"] and r["attempt"] == 1 and r["start"] < r["end"] for r in records.values())
+    assert len({r["node_id"] for r in records.values()}) == 1 and not overlapping(records)
+    assert len(list((bench / bm.TUNE_DIR).iterdir())) == 1, "one Tune experiment"
+    # A second call schedules nothing (the runs are finished) and reuses the final evaluations.
     ckpt = bm.run_dir(bench, "spread", "qmix_mlp", 0) / "checkpoint"
     mtime = ckpt.stat().st_mtime_ns
     logs: list[str] = []
-    bm.run_benchmark(bm.load_plan(plan_path), out, log=logs.append)
+    bm.run_benchmark(plan, out, log=logs.append)
     assert ckpt.stat().st_mtime_ns == mtime
-    assert sum("not trained again" in s for s in logs) == 2
+    assert sum("not trained again" in s for s in logs) == 4
+    assert len(list((bench / bm.TUNE_DIR).iterdir())) == 1, "no Tune experiment when nothing is to train"
     pd.testing.assert_frame_equal(pd.read_csv(bench / "results.csv"), results)
-    # A run killed mid-training (spec, a periodic checkpoint that is not finished, a partial
-    # eval.csv) restarts from its start: its curve is rewritten whole, nothing of the killed
-    # attempt is mixed in.
-    killed = bm.run_dir(bench, "spread", "ff_mlp", 0)
-    state_path = killed / "checkpoint" / RUN_STATE
-    state = json.loads(state_path.read_text())
-    assert state["finished"] and is_finished(killed)
-    state_path.write_text(json.dumps({**state, "finished": False, "rows": state["rows"][:1]}))
-    (killed / bm.FINAL_EVAL).unlink()
-    fields = csv_fields(bm.EVAL_DOMAINS)
-    (killed / EVAL_CSV).write_text(",".join(fields) + "\n" + ",".join(["0"] * len(fields)) + "\n")
-    assert not is_finished(killed)
-    logs.clear()
-    bm.run_benchmark(bm.load_plan(plan_path), out, log=logs.append)
-    assert sum("not trained again" in s for s in logs) == 1 and is_finished(killed)
-    assert sum("training it again from the start" in s for s in logs) == 1
-    ev = pd.read_csv(killed / EVAL_CSV)
-    assert len(ev) == 3 and ev["env_steps"].iloc[0] == 0 and ev["env_steps"].iloc[-1] >= 600
-    assert (killed / bm.FINAL_EVAL).is_file()
-    # A changed plan under the same name is refused rather than mixed in.
-    changed = write_plan(tmp_path, {**plan_data, "overrides": {**TINY_OVERRIDES, "lr": 1e-3}}, "changed.yaml")
+    # A changed plan under the same name is refused rather than mixed in; so is a bad plan.
+    changed = write_plan(tmp_path, {**TINY_PLAN, "overrides": {**TINY_OVERRIDES, "lr": 1e-3}}, "changed.yaml")
     with pytest.raises(ValueError, match="another spec"):
         bm.run_benchmark(bm.load_plan(changed), out, log=logs.append)
     with pytest.raises(SystemExit):
-        script.main([str(write_plan(tmp_path, {**plan_data, "envs": ["mars"]}, "bad.yaml"))])
+        load_script("benchmark").main([str(write_plan(tmp_path, {**TINY_PLAN, "envs": ["mars"]}, "bad.yaml"))])
+
+
+@pytest.mark.long
+@pytest.mark.slow
+def test_killed_run_restarts_from_scratch_through_tune(tiny_benchmark: tuple[Path, Path], tmp_path: Path) -> None:
+    """A run killed mid-training is trained again from its start (its curve rewritten whole, nothing
+    of the killed attempt mixed in) as a Tune trial; the finished runs are not scheduled; the
+    report has no duplicate rows and, seeded training being deterministic, equals the first one."""
+    plan, out, bench = copy_benchmark(tiny_benchmark, tmp_path)
+    results = pd.read_csv(bench / "results.csv")
+    finished = {r: (bm.run_dir(bench, *r) / "checkpoint").stat().st_mtime_ns for r in plan.runs()}
+    killed = bm.run_dir(bench, "spread", "ff_mlp", 0)
+    kill(killed)
+    logs: list[str] = []
+    bm.run_benchmark(plan, out, log=logs.append)
+    assert sum("not trained again" in s for s in logs) == 3 and is_finished(killed)
+    assert sum("training it again from the start" in s for s in logs) == 1
+    assert "1 of 4 runs to train" in "\n".join(logs)
+    for r, mtime in finished.items():
+        changed = (bm.run_dir(bench, *r) / "checkpoint").stat().st_mtime_ns != mtime
+        assert changed == (r == ("spread", "ff_mlp", 0)), r
+    ev = pd.read_csv(killed / EVAL_CSV)
+    assert len(ev) == 3 and ev["env_steps"].iloc[0] == 0 and ev["env_steps"].iloc[-1] >= 1000
+    assert (killed / bm.FINAL_EVAL).is_file()
+    record = json.loads((killed / bm.TRIAL_RECORD).read_text())
+    assert record["trained"] and record["end"] is not None
+    again = pd.read_csv(bench / "results.csv")
+    assert not again.duplicated(["env", "domain", "method", "seed", "episode"]).any()
+    pd.testing.assert_frame_equal(again, results)
+
+
+@pytest.mark.long
+@pytest.mark.slow
+def test_failing_run_is_retried_then_named(
+    tiny_benchmark: tuple[Path, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    """A run whose training raises is retried (``--max-failures 1``: two attempts), then named in
+    the script's final message with its error, and the exit status is 1; the other runs are kept:
+    another unfinished run trains to its end in the same Tune run, the finished ones stay as they
+    were, and no report is written."""
+    import rllib_ff.benchmark.trials as trials
+
+    plan, out, bench = copy_benchmark(tiny_benchmark, tmp_path)
+    failing, other = bm.run_dir(bench, "spread", "qmix_mlp", 0), bm.run_dir(bench, "spread", "ff_mlp", 0)
+    kill(failing)
+    kill(other)
+    kept = {r: (bm.run_dir(bench, *r) / "checkpoint").stat().st_mtime_ns for r in plan.runs()[2:]}  # tag's
+    report = (bench / "results.csv").stat().st_mtime_ns
+    real = trials.train_run
+
+    def train_or_fail(plan, env, method, seed, out, **kwargs):  # shipped to the trials by value
+        if (env, method) == ("spread", "qmix_mlp"):
+            raise RuntimeError("injected failure at env step 10")
+        return real(plan, env, method, seed, out, **kwargs)
+
+    monkeypatch.setattr(trials, "train_run", train_or_fail)
+    capsys.readouterr()
+    code = load_script("benchmark").main([str(plan.source), "--out", str(out), "--max-failures", "1"])
+    err = capsys.readouterr().err
+    assert code == 1, err[-3000:]
+    message = err[err.index("benchmark.py: ") :]
+    assert "1 of 4 runs failed" in message and "up to 2 time(s)" in message
+    assert "spread/qmix_mlp/seed0: RuntimeError: injected failure at env step 10" in message
+    for name in ("spread/ff_mlp/seed0", "tag/qmix_mlp/seed0", "tag/ff_mlp/seed0"):
+        assert name not in message
+    error_file = re.search(r"Tune's log: (\S+error\.txt)", message)
+    assert error_file and "injected failure" in Path(error_file[1]).read_text()
+    record = json.loads((failing / bm.TRIAL_RECORD).read_text())
+    assert record["attempt"] == 2 and "injected failure" in record["error"], record
+    assert bm.run_done(plan, other) and json.loads((other / bm.TRIAL_RECORD).read_text())["trained"]
+    assert not bm.run_done(plan, failing)
+    for r, mtime in kept.items():
+        assert (bm.run_dir(bench, *r) / "checkpoint").stat().st_mtime_ns == mtime, r
+    assert (bench / "results.csv").stat().st_mtime_ns == report, "no report while a run is missing"
+
+
+@pytest.mark.long
+def test_two_node_cluster_runs_trials_at_once(tiny_benchmark: tuple[Path, Path], tmp_path: Path) -> None:
+    """On a two-node ``ray.cluster_utils.Cluster`` (``RAY_ADDRESS``, 2 CPUs per node: one trial per
+    node) the plan's two runs still to train run at the same time on the two nodes (from their
+    ``trial.json``), written under ``--storage`` and collected into ``--out``, whose ``results.csv``
+    equals the sequential run's (the fixture's, one trial at a time). Of the other two runs one is
+    already done in ``--out`` (not scheduled, not collected) and one in ``--storage`` (not
+    scheduled, collected)."""
+    import shutil
+    import subprocess
+    import sys
+
+    from ray.cluster_utils import Cluster
+
+    plan_path, sequential = tiny_benchmark
+    plan = bm.load_plan(plan_path)
+    out, storage = tmp_path / "out", tmp_path / "storage"
+    done_in_out, done_in_storage = ("spread", "qmix_mlp", 0), ("tag", "ff_mlp", 0)
+    for root, r in ((out, done_in_out), (storage, done_in_storage)):
+        shutil.copytree(bm.run_dir(sequential / "tiny", *r), bm.run_dir(root / "tiny", *r))
+    cluster = Cluster(initialize_head=True, connect=False, head_node_args={"num_cpus": 2})
+    try:
+        cluster.add_node(num_cpus=2)
+        cluster.wait_for_nodes()
+        node_ids = {n.node_id for n in cluster.list_all_nodes()}
+        assert len(node_ids) == 2
+        env = {**os.environ, "RAY_ADDRESS": cluster.address, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+        cmd = [sys.executable, str(conftest.SCRIPTS / "benchmark.py"), str(plan_path), "--out", str(out)]
+        done = subprocess.run(
+            [*cmd, "--storage", str(storage)], env=env, capture_output=True, text=True, timeout=600, check=False
+        )
+        assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    finally:
+        cluster.shutdown()
+    bench, stored = out / "tiny", storage / "tiny"
+    assert "2 of 4 runs to train" in done.stderr
+    trained = [bm.run_name(*r) for r in plan.runs() if r not in (done_in_out, done_in_storage)]
+    records = {k: v for k, v in trial_records(bench, plan).items() if k in trained}  # this run's two trials
+    assert overlapping(records) == [tuple(sorted(trained))], records
+    assert {r["node_id"] for r in records.values()} == node_ids, "one trial on each node"
+    collected = trial_records(bench, plan)
+    for r in plan.runs():  # the storage's runs collected into --out, the one done there left as it was
+        record = bm.run_dir(stored, *r) / bm.TRIAL_RECORD
+        assert record.is_file() == (r != done_in_out), r
+        if record.is_file():
+            assert json.loads(record.read_text()) == collected[bm.run_name(*r)], r
+    assert not (bench / bm.TUNE_DIR).exists() and (stored / bm.TUNE_DIR).is_dir()
+    parallel = pd.read_csv(bench / "results.csv")
+    pd.testing.assert_frame_equal(parallel, pd.read_csv(sequential / "tiny" / "results.csv"))
+    assert (bench / "table.md").read_text() == (sequential / "tiny" / "table.md").read_text()
 
 
 def test_difference_against_the_baseline_by_hand() -> None:

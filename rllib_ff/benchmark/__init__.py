@@ -1,6 +1,6 @@
 """The paper-style results pipeline: train every (env, method, seed) of a plan, evaluate OOD, report.
 
-    python scripts/benchmark.py plans/small.yaml [--out runs/benchmark] [--only-report]
+    python scripts/benchmark.py plans/small.yaml [--out runs/benchmark] [--storage DIR] [--only-report]
 
 Plan (YAML; :func:`load_plan` validates it into a :class:`Plan`; any bad key or value is a
 ``ValueError`` that names the plan file, the field and the allowed values)::
@@ -24,22 +24,27 @@ set ``backbone`` or ``flicker_fusion`` (those define the methods); :meth:`Plan.c
 builds and validates every run's ``QMIXConfig`` before any training starts.
 
 What :func:`run_benchmark` does, for each env, seed and method (in that nesting, so that an
-interrupted benchmark has the methods equally far):
+interrupted benchmark has the methods equally far), each run a Ray Tune trial of its own, as many
+at once as the Ray cluster fits (:mod:`rllib_ff.benchmark.trials`: scheduling, retries, the
+``trial.json`` record of where and when a run trained, the storage folder and collecting from it):
 
 1. trains ``build_config(env, method, seed=seed, overrides=plan.overrides)`` in-domain with
    ``rllib_ff.experiment.run(..., eval_domains=("in_domain", "ood1", "ood2"))`` into
    ``<out>/<name>/runs/<env>/<method>/seed<seed>/`` (``eval.csv``: the periodic greedy
    evaluation in every domain; ``checkpoint``, saved at every periodic evaluation; ``run.json``:
-   the run's spec). A finished run (its checkpoint says so: ``rllib_ff.experiment.is_finished``)
-   is skipped; an unfinished one (killed mid-training) is trained again from its start, so each
-   run's data comes from one uninterrupted training; if its ``run.json`` differs from the plan's
-   spec for it, that is a ``ValueError`` (use another name);
+   the run's spec; ``trial.json``: the trial's node and start/end time). A finished run (its
+   checkpoint says so: ``rllib_ff.experiment.is_finished``) with its final evaluation is skipped
+   (not even scheduled); an unfinished one (killed mid-training, or a failed attempt) is trained
+   again from its start, so each run's data comes from one uninterrupted training; if its
+   ``run.json`` differs from the plan's spec for it, that is a ``ValueError`` (use another name);
 2. evaluates the final checkpoint with :func:`rllib_ff.evaluate` (the agent module alone,
    greedy, FlickerFusion's dropout for FF methods) in ood1, ood2 and in_domain (for reference),
    ``eval.episodes`` episodes each with reset seeds ``eval.seed + i``, the same for every run,
    into ``final_eval.json`` (skipped when it exists for the same episodes and seed);
 
-then :func:`write_reports` writes, each file atomically, into ``<out>/<name>/``:
+then, once every run is done (a run that still fails after Tune's retries is named in
+:class:`BenchmarkFailed`, and no report is written), :func:`write_reports` writes, each file
+atomically, into ``<out>/<name>/``:
 
 - ``results.csv``: one row per env, domain, method, seed and episode of the final evaluation:
   ``env, domain, benchmark, method, seed, episode, eval_seed, team_return, env_steps``
@@ -86,8 +91,9 @@ present and names the missing ones.
 Modules (each imports only those before it): ``plan`` (the schema: :class:`Plan`,
 :func:`parse_plan`, :func:`load_plan`, and the run folders' layout, :func:`run_dir`), ``stats``
 (IQM through ``scipy.stats.trim_mean``, the bootstrap CI, per-seed summaries), ``plots``,
-``report`` (tables, :func:`collect`, :func:`write_reports`) and ``run`` (:func:`train_run`,
-:func:`evaluate_run`, :func:`run_benchmark`). Every public name is re-exported here.
+``report`` (tables, :func:`collect`, :func:`write_reports`), ``run`` (one run's folder:
+:func:`check_run_spec`, :func:`run_done`, :func:`train_run`, :func:`evaluate_run`) and ``trials``
+(:func:`run_benchmark` on Ray Tune). Every public name is re-exported here.
 """
 
 from rllib_ff.benchmark.plan import (
@@ -138,7 +144,7 @@ from rllib_ff.benchmark.report import (
     rank_marks,
     write_reports,
 )
-from rllib_ff.benchmark.run import evaluate_run, run_benchmark, train_run
+from rllib_ff.benchmark.run import check_run_spec, evaluate_run, final_eval, run_done, train_run
 from rllib_ff.benchmark.stats import (
     BOOTSTRAP_RESAMPLES,
     BOOTSTRAP_SEED,
@@ -153,6 +159,18 @@ from rllib_ff.benchmark.stats import (
     seed_summary,
     uncertainty_points,
 )
+from rllib_ff.benchmark.trials import (
+    DEFAULT_MAX_FAILURES,
+    TRIAL_RECORD,
+    TUNE_DIR,
+    BenchmarkFailed,
+    benchmark_trial,
+    check_storage,
+    collect_runs,
+    parse_run_name,
+    run_benchmark,
+    run_name,
+)
 
 __all__ = [
     "BEST",
@@ -165,6 +183,7 @@ __all__ = [
     "CURVE_COLUMNS",
     "DECIMALS",
     "DEFAULT_EVAL",
+    "DEFAULT_MAX_FAILURES",
     "DOMAIN_LABELS",
     "EVAL_DOMAINS",
     "EVAL_KEYS",
@@ -184,15 +203,23 @@ __all__ = [
     "RUN_SPEC",
     "SECOND",
     "TABLE_MD",
+    "TRIAL_RECORD",
+    "TUNE_DIR",
     "UNCERTAINTY_PNG",
+    "BenchmarkFailed",
     "Budget",
     "EvalSpec",
     "Plan",
     "benchmark_label",
+    "benchmark_trial",
+    "check_run_spec",
+    "check_storage",
     "collect",
+    "collect_runs",
     "curve_summary",
     "difference_summary",
     "evaluate_run",
+    "final_eval",
     "fit_slope",
     "fmt",
     "format_differences",
@@ -205,6 +232,7 @@ __all__ = [
     "mark",
     "parse_markdown_table",
     "parse_plan",
+    "parse_run_name",
     "per_seed_means",
     "plot_boxplot",
     "plot_curves",
@@ -212,6 +240,8 @@ __all__ = [
     "rank_marks",
     "run_benchmark",
     "run_dir",
+    "run_done",
+    "run_name",
     "seed_summary",
     "train_run",
     "uncertainty_points",

@@ -1,31 +1,33 @@
-"""Training and final evaluation of every run of a plan (see :mod:`rllib_ff.benchmark`)."""
+"""One run of a plan: its folder's state, its training and its final evaluation (see :mod:`rllib_ff.benchmark`).
+
+:func:`check_run_spec` refuses a folder that holds another run than the plan's; :func:`run_done`
+tells whether a folder holds the finished run with its final evaluation (the benchmark then does
+not schedule it); :func:`train_run` trains it (from scratch unless finished) and
+:func:`evaluate_run` evaluates its final checkpoint. :mod:`rllib_ff.benchmark.trials` runs them in
+Ray Tune trials.
+"""
 
 from __future__ import annotations
 
 import json
-import os
-import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from rllib_ff.benchmark.plan import EVAL_DOMAINS, FINAL_EVAL, RUN_SPEC, Plan, run_dir
-from rllib_ff.benchmark.report import write_reports
+from rllib_ff.benchmark.plan import EVAL_DOMAINS, FINAL_EVAL, RUN_SPEC, Plan
 
 
-def _write_json(path: Path, obj: Any) -> None:
+def write_json(path: Path, obj: Any) -> None:
+    """``obj`` as indented JSON into ``path``, atomically."""
     from rllib_ff.experiment import atomic_write_text
 
     atomic_write_text(path, json.dumps(obj, indent=2) + "\n")
 
 
-def train_run(plan: Plan, env: str, method: str, seed: int, out: Path, *, log: Callable[[str], None]) -> bool:
-    """Train one run into ``out`` unless it holds the finished run; True if it trained."""
-    from rllib_ff.experiment import CHECKPOINT_DIR, build_config, is_finished, run
-
+def check_run_spec(plan: Plan, env: str, method: str, seed: int, out: Path) -> None:
+    """``ValueError`` if ``out`` holds a ``run.json`` of another run than ``plan``'s (env, method, seed)."""
     spec = plan.run_spec(env, method, seed)
     spec_path = out / RUN_SPEC
     if spec_path.exists():
@@ -35,16 +37,59 @@ def train_run(plan: Plan, env: str, method: str, seed: int, out: Path, *, log: C
                 f"{out} holds a run with another spec ({spec_path}: {recorded}) than plan {plan.source} asks for "
                 f"({spec}): give the plan another name or --out, or delete that run"
             )
+
+
+def final_eval(plan: Plan, out: Path) -> dict[str, Any] | None:
+    """The run's ``final_eval.json`` if it holds the plan's final evaluation (episodes and seed), else None."""
+    path = out / FINAL_EVAL
+    if not path.exists():
+        return None
+    done = json.loads(path.read_text())
+    ev = plan.evaluation
+    return done if done.get("episodes") == ev.episodes and done.get("seed") == ev.seed else None
+
+
+def run_done(plan: Plan, out: Path) -> bool:
+    """Whether ``out`` holds a finished training and the plan's final evaluation of it."""
+    from rllib_ff.experiment import is_finished
+
+    return out.is_dir() and is_finished(out) and final_eval(plan, out) is not None
+
+
+def train_run(
+    plan: Plan,
+    env: str,
+    method: str,
+    seed: int,
+    out: Path,
+    *,
+    log: Callable[[str], None],
+    num_env_runners: int = 1,
+    num_gpus_per_learner: float = 0,
+) -> bool:
+    """Train one run into ``out`` unless it holds the finished run; True if it trained.
+
+    An unfinished run there (killed mid-training) is trained again from its start.
+    ``num_env_runners`` and ``num_gpus_per_learner`` are resources, not part of the run's spec.
+    """
+    from rllib_ff.experiment import CHECKPOINT_DIR, build_config, is_finished, run
+
+    check_run_spec(plan, env, method, seed, out)
     if is_finished(out):
         log(f"[benchmark] {env}/{method}/seed{seed}: finished run exists, not trained again")
         return False
     if (out / CHECKPOINT_DIR).is_dir():  # a run killed mid-training: start it again, from scratch
         log(f"[benchmark] {env}/{method}/seed{seed}: unfinished run (killed?), training it again from the start")
-    _write_json(spec_path, spec)
+    write_json(out / RUN_SPEC, plan.run_spec(env, method, seed))
     budget = plan.budget(env)
-    config = build_config(env, method, seed=seed, overrides=plan.overrides).evaluation(
-        evaluation_duration=budget.test_episodes
-    )
+    config = build_config(
+        env,
+        method,
+        seed=seed,
+        overrides=plan.overrides,
+        num_env_runners=num_env_runners,
+        num_gpus_per_learner=num_gpus_per_learner,
+    ).evaluation(evaluation_duration=budget.test_episodes)
     log(f"[benchmark] {env}/{method}/seed{seed}: training {budget.total_env_steps} env steps")
     algo, _ = run(
         config,
@@ -63,36 +108,15 @@ def evaluate_run(plan: Plan, env: str, out: Path, *, log: Callable[[str], None])
     from rllib_ff.evaluation import evaluate
     from rllib_ff.experiment import CHECKPOINT_DIR
 
-    path = out / FINAL_EVAL
+    done = final_eval(plan, out)
+    if done is not None:
+        return done
     ev = plan.evaluation
-    if path.exists():
-        done = json.loads(path.read_text())
-        if done.get("episodes") == ev.episodes and done.get("seed") == ev.seed:
-            return done
     returns = {}
     for d in EVAL_DOMAINS:
         res = evaluate(out / CHECKPOINT_DIR, env, d, episodes=ev.episodes, seed=ev.seed)
         returns[d] = res.returns
     done = {"episodes": ev.episodes, "seed": ev.seed, "returns": returns}
-    _write_json(path, done)
+    write_json(out / FINAL_EVAL, done)
     log(f"[benchmark] {out}: final eval " + "  ".join(f"{d}={np.mean(r):.2f}" for d, r in returns.items()))
     return done
-
-
-def run_benchmark(plan: Plan, out_root: str | os.PathLike, *, log: Callable[[str], None] | None = None) -> Path:
-    """Train and evaluate every run of ``plan`` (skipping finished ones), then write the reports.
-
-    Needs ray running (``ray.init``) for the env runners. Returns ``<out_root>/<plan.name>``.
-    """
-    log = log or (lambda s: print(s, file=sys.stderr, flush=True))
-    bench_dir = Path(out_root) / plan.name
-    plan.check_configs()
-    start = time.time()
-    for i, (env, method, seed) in enumerate(plan.runs(), 1):
-        out = run_dir(bench_dir, env, method, seed)
-        log(f"[benchmark] run {i}/{len(plan.runs())}: {env} {method} seed {seed} ({time.time() - start:.0f} s)")
-        train_run(plan, env, method, seed, out, log=log)
-        evaluate_run(plan, env, out, log=log)
-    write_reports(plan, bench_dir, log=log)
-    log(f"[benchmark] done in {time.time() - start:.0f} s: {bench_dir}")
-    return bench_dir
