@@ -9,7 +9,7 @@ outputs, ``table.md`` recomputed from ``results.csv`` with pandas; a run killed 
 again from its start (finished runs not scheduled, the same ``results.csv``); a failing run
 retried, then named with a non-zero exit while the other runs are kept; and on a two-node
 ``ray.cluster_utils.Cluster`` two trials at once on different nodes, with the sequential run's
-``results.csv``. About 7 minutes on 2 CPUs busy with other training jobs.
+``results.csv``. About 3.5 minutes on 2 CPUs busy with other training jobs (load ~12).
 """
 
 from __future__ import annotations
