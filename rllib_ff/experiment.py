@@ -21,6 +21,12 @@ comes back with RLlib's ``restore_from_path``. ``run(..., stop=fn)`` checks ``fn
 training iteration; a non-empty reason (e.g. the name of a signal) saves a checkpoint and raises
 :class:`RunInterrupted`. :func:`is_finished` tells whether ``<out>`` holds a finished run.
 
+A run that ends without one gradient update (its replay never held ``train_batch_size`` whole
+episodes, so every evaluation is of the untrained network) warns: :class:`ZeroUpdatesWarning`
+(``warnings.warn``) and the same line in its log, naming the episodes collected, the batch size and
+what to change. The run state records :data:`NUM_GRADIENT_UPDATES` (the algorithm's lifetime count
+when last saved).
+
 ``eval.csv`` columns: ``CSV_FIELDS`` (``eval_team_return_mean`` / ``_std``: the greedy evaluation
 in the config's own env, i.e. in-domain, exactly as without ``eval_domains``), then for each
 domain of ``run(..., eval_domains=...)`` (default ``("in_domain",)``)
@@ -39,6 +45,7 @@ import shutil
 import sys
 import tempfile
 import time
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -72,8 +79,10 @@ from rllib_ff.metrics import EPSILON as EPSILON_COL
 from rllib_ff.qmix.constants import (
     EPSILON,
     LOSS,
+    NUM_GRADIENT_UPDATES_LIFETIME,
     Q_TOT_MEAN,
     REFIL_IM_LOSS,
+    REPLAY_EPISODES,
     TARGET_MEAN,
     TD_LOSS,
     TEAM_RETURN_MEAN,
@@ -86,6 +95,8 @@ EVAL_CSV = "eval.csv"
 #: The run's progress record inside each checkpoint (see the module docstring).
 RUN_STATE = "run_state.json"
 CSV_FIELDS = (ENV_STEPS, ITERATION, WALL_S, EVAL_RETURN, EVAL_RETURN_STD, TRAIN_RETURN, EPSILON_COL)
+#: :data:`RUN_STATE` field: gradient updates so far (0 at the end: :class:`ZeroUpdatesWarning`).
+NUM_GRADIENT_UPDATES = "num_gradient_updates"
 #: FlickerFusion settings that define a method (``METHODS``): an override may not contradict them.
 METHOD_FF_KEYS = ("enabled", "mode")
 #: Training is always in-domain: ``run`` evaluates this domain unless told otherwise.
@@ -260,6 +271,28 @@ class RunInterrupted(Exception):
         self.reason, self.env_steps, self.checkpoint = reason, env_steps, checkpoint
 
 
+class ZeroUpdatesWarning(UserWarning):
+    """A run reached its budget without one gradient update: its evaluations are of the untrained network."""
+
+
+def zero_updates_message(*, env_steps: int, episodes: int, train_batch_size: int) -> str:
+    """Why a run of ``env_steps`` did no gradient update, and what to change (:class:`ZeroUpdatesWarning`).
+
+    ``episodes``: whole episodes in the replay at the end (fewer than ``train_batch_size``).
+    """
+    if episodes > 0:
+        per_episode = env_steps / episodes
+        need = f"about {int(per_episode * train_batch_size) + 1} env steps at this run's {per_episode:.0f} per episode"
+    else:
+        need = "more env steps than one episode per parallel env"
+    return (
+        f"the run ended at {env_steps} env steps with 0 gradient updates: the replay held {episodes} whole "
+        f"episodes, fewer than train_batch_size={train_batch_size} (episodes per update), so every evaluation "
+        f"is of the untrained network. Give it a larger budget (one batch needs {need}) or a smaller "
+        "train_batch_size"
+    )
+
+
 def read_run_state(out_dir: str | os.PathLike) -> dict[str, Any] | None:
     """The :data:`RUN_STATE` of ``<out_dir>/checkpoint``, or None if there is no checkpoint.
 
@@ -330,7 +363,9 @@ def run(
     algo = algo or config.build_algo()
     rows: list[dict[str, Any]] = []
     steps, next_test, wall0 = 0, 0, 0.0
+    updates, episodes = 0, 0
     if saved is not None:
+        updates = int(saved.get(NUM_GRADIENT_UPDATES, 0))
         restore_algorithm(algo, out / CHECKPOINT_DIR)  # an unreadable file: ValueError naming it
         rows, steps, next_test, wall0 = saved["rows"], saved["env_steps"], saved["next_test"], saved["wall_s"]
         log(f"resumed {out / CHECKPOINT_DIR} at {steps} env steps ({len(rows)} evaluations done)")
@@ -349,6 +384,7 @@ def run(
             "rows": rows,
             "env_steps": steps,
             "next_test": next_test,
+            NUM_GRADIENT_UPDATES: updates,
             "wall_s": round(time.time() - start, 1),
             "finished": finished,
         }
@@ -398,6 +434,8 @@ def run(
     while steps < total_env_steps:
         result = algo.train()
         steps = int(result["env_runners"]["num_env_steps_sampled_lifetime"])
+        updates = max(updates, int(result.get(NUM_GRADIENT_UPDATES_LIFETIME, 0)))
+        episodes = int(result.get(REPLAY_EPISODES, episodes))
         now = time.time() - start
         if now - last_print >= 5.0 or steps >= total_env_steps:
             last_print = now
@@ -417,6 +455,13 @@ def run(
             if not evaluated:
                 checkpoint(finished=False)
             raise RunInterrupted(reason, env_steps=steps, checkpoint=None if out is None else out / CHECKPOINT_DIR)
+    if updates == 0:
+        message = zero_updates_message(
+            env_steps=steps, episodes=episodes, train_batch_size=int(config.train_batch_size)
+        )
+        where = f"{out}: " if out is not None else ""
+        log(f"WARNING: {where}{message}")
+        warnings.warn(where + message, ZeroUpdatesWarning, stacklevel=2)
     if out is not None:
         log(f"checkpoint: {out / CHECKPOINT_DIR}")
     return algo, rows
