@@ -50,7 +50,9 @@ REPORT_KEYS = (ENV_STEPS, TRAIN_RETURN, EVAL_RETURN, NODE_ID)
 #: Status of a trial that stopped before its budget without an error (e.g. an interrupted sweep).
 UNFINISHED = "unfinished"
 
-#: ``--smoke``: a budget and fixed values small enough to check the whole pipeline in a minute.
+#: ``--smoke``: a budget and fixed values small enough to check the whole pipeline in a minute;
+#: :func:`smoke_config` raises the budget where a trial's first report would come before its first
+#: gradient update (:func:`first_update_env_steps`).
 SMOKE_BUDGET = {"total_env_steps": 800, "test_interval": 400, "test_episodes": 2}
 SMOKE_FIXED = {
     "rnn_input_dim": 16,
@@ -70,12 +72,51 @@ def eval_key(domain: str) -> str:
     return eval_return(domain)
 
 
+def _extreme(cfg: SweepConfig, key: str, *, largest: bool) -> int:
+    """The largest (or smallest) value ``key`` takes in ``cfg``'s trials: over its search-space
+    values (a range's bound), else its fixed value, else the env's default."""
+    from rllib_ff.configs import training_overrides
+
+    if key in cfg.search_space:
+        ((name, args),) = cfg.search_space[key].items()
+        values = list(args) if name in ("grid", "choice") else [args[0], args[1] - (name == "randint")]
+        return int(max(values) if largest else min(values))
+    return int(cfg.fixed[key] if key in cfg.fixed else training_overrides(cfg.env, cfg.method)[key])
+
+
+def first_update_env_steps(cfg: SweepConfig) -> int:
+    """Env steps by which every trial of ``cfg`` has done its first gradient update (one env runner).
+
+    QMIX updates once its replay holds ``train_batch_size`` whole episodes; an env runner adds
+    ``num_envs_per_env_runner`` episodes of at most the env's ``t_max`` steps per iteration, so this
+    is ``ceil(train_batch_size / num_envs) * num_envs * t_max`` for the trial that needs the most
+    (largest batch, fewest envs). More env runners only get there sooner.
+    """
+    from mpev2.scenarios import SCENARIOS
+
+    batch = _extreme(cfg, "train_batch_size", largest=True)
+    envs = _extreme(cfg, "num_envs_per_env_runner", largest=False)
+    return -(-batch // envs) * envs * int(SCENARIOS[cfg.env].t_max)
+
+
 def smoke_config(cfg: SweepConfig) -> SweepConfig:
-    """``cfg`` with the tiny :data:`SMOKE_BUDGET` / :data:`SMOKE_FIXED` and :data:`SMOKE_SAMPLES` trials."""
+    """``cfg`` with the tiny :data:`SMOKE_BUDGET` / :data:`SMOKE_FIXED` and :data:`SMOKE_SAMPLES` trials.
+
+    The test interval is at least :func:`first_update_env_steps` (the budget two intervals), so every
+    trial's first report follows a gradient update: its score is a trained network's, not the
+    untrained one's that every trial would share.
+    """
     from dataclasses import replace
 
     fixed = {**cfg.fixed, **{k: v for k, v in SMOKE_FIXED.items() if k not in cfg.search_space}}
-    return replace(cfg, budget=dict(SMOKE_BUDGET), fixed=fixed, num_samples=min(cfg.num_samples, SMOKE_SAMPLES))
+    smoke = replace(cfg, fixed=fixed, num_samples=min(cfg.num_samples, SMOKE_SAMPLES))
+    interval = max(SMOKE_BUDGET["test_interval"], first_update_env_steps(smoke))
+    budget = {
+        **SMOKE_BUDGET,
+        "test_interval": interval,
+        "total_env_steps": max(SMOKE_BUDGET["total_env_steps"], 2 * interval),
+    }
+    return replace(smoke, budget=budget)
 
 
 def trial_context(

@@ -324,3 +324,23 @@ def test_exponent_floats_in_a_file_are_numbers(tmp_path: Path) -> None:
     assert "1e-4" in path.read_text()
     cfg = load_sweep_config(path)
     assert cfg.search_space["lr"] == {"uniform": [1e-4, 1e-3]}
+
+
+# ---------------------------------------------------------------------------- --smoke
+
+
+def test_smoke_trials_update_before_their_first_report() -> None:
+    """Every shipped config's ``--smoke`` trials report only after a gradient update (computed from
+    the config: t_max, batch, parallel envs), and a batch the tiny budget cannot fill raises it."""
+    from dataclasses import replace
+
+    from rllib_ff.sweep import SMOKE_BUDGET, first_update_env_steps, smoke_config
+
+    for env, method in PAIRS:
+        smoke = smoke_config(load(env, method))
+        first = first_update_env_steps(smoke)
+        assert first <= smoke.budget["test_interval"] < smoke.budget["total_env_steps"], (env, method, first)
+    big_batch = replace(load("spread", "qmix_mlp"), search_space={"train_batch_size": {"grid": [2, 16]}})
+    smoke = smoke_config(big_batch)  # 16 episodes of 100 steps (8 iterations of 2 parallel envs)
+    assert first_update_env_steps(smoke) == 1600 > SMOKE_BUDGET["test_interval"]
+    assert smoke.budget == {**SMOKE_BUDGET, "test_interval": 1600, "total_env_steps": 3200}
