@@ -21,6 +21,17 @@ comes back with RLlib's ``restore_from_path``. ``run(..., stop=fn)`` checks ``fn
 training iteration; a non-empty reason (e.g. the name of a signal) saves a checkpoint and raises
 :class:`RunInterrupted`. :func:`is_finished` tells whether ``<out>`` holds a finished run.
 
+While ``run`` writes into ``out_dir`` it holds an exclusive lock on it (:func:`lock_out_dir`:
+``fcntl.flock`` on ``<out>/run.lock``, which records the holder's pid and host): a second run on
+the same folder fails at once with :class:`OutDirLocked` naming the folder and the holder, instead
+of both writing into it. The lock is re-entrant within a process (``scripts/train.py`` takes it
+before checking the folder, then calls ``run``) and ends with the process, however it ends.
+
+On start and resume ``run`` repairs what a crash between the two renames of
+:func:`save_checkpoint` leaves (:func:`recover_checkpoint`): ``.checkpoint.old`` without
+``checkpoint`` is the last complete checkpoint and is renamed back; beside a ``checkpoint`` it is
+stale and removed; either with a log line.
+
 A run that ends without one gradient update (its replay never held ``train_batch_size`` whole
 episodes, so every evaluation is of the untrained network) warns: :class:`ZeroUpdatesWarning`
 (``warnings.warn``) and the same line in its log, naming the episodes collected, the batch size and
@@ -37,16 +48,19 @@ in-domain column reuses the in-domain evaluation when the config trains in-domai
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import fcntl
 import io
 import json
 import os
 import shutil
+import socket
 import sys
 import tempfile
 import time
 import warnings
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -91,6 +105,8 @@ from rllib_ff.qmix.constants import (
 from rllib_ff.qmix.qmix import QMIXConfig
 
 CHECKPOINT_DIR = "checkpoint"
+#: The run folder's lock file (:func:`lock_out_dir`); it stays, unlocked, after the run.
+LOCK_FILE = "run.lock"
 EVAL_CSV = "eval.csv"
 #: The run's progress record inside each checkpoint (see the module docstring).
 RUN_STATE = "run_state.json"
@@ -242,16 +258,88 @@ def save_checkpoint(algo: Any, path: Path, *, run_state: Mapping[str, Any] | Non
 def swap_in_dir(tmp: Path, path: Path) -> None:
     """Put the complete directory ``tmp`` (made beside ``path``) in place of ``path`` by renames:
     a crash leaves either the old or the new directory at ``path`` (or, between the two renames,
-    the old one at ``.<name>.old``), never half of one."""
+    the old one at ``.<name>.old``, which :func:`recover_checkpoint` repairs), never half of one."""
     os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp creates 0700
     old = None
     if path.exists():
-        old = path.with_name(f".{path.name}.old")
+        old = old_checkpoint_path(path)
         shutil.rmtree(old, ignore_errors=True)
         os.replace(path, old)
     os.replace(tmp, path)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
+
+
+def old_checkpoint_path(path: Path) -> Path:
+    """Where :func:`swap_in_dir` keeps the previous ``path`` between its two renames."""
+    return path.with_name(f".{path.name}.old")
+
+
+def recover_checkpoint(out_dir: str | os.PathLike, *, log: Callable[[str], None]) -> None:
+    """Repair ``<out_dir>/checkpoint`` after a crash between :func:`swap_in_dir`'s two renames.
+
+    ``.checkpoint.old`` alone: the last complete checkpoint, renamed back to ``checkpoint``; beside
+    a ``checkpoint``: stale (the new one was already in place), removed. Each says so via ``log``.
+    Call it with the folder locked (:func:`lock_out_dir`).
+    """
+    path = Path(out_dir) / CHECKPOINT_DIR
+    old = old_checkpoint_path(path)
+    if not old.is_dir():
+        return
+    if path.exists():
+        shutil.rmtree(old)
+        log(f"removed {old}: a stale copy of the previous checkpoint left by a crash while {path} was saved")
+    else:
+        os.replace(old, path)
+        log(f"restored {path} from {old}: a crash while saving the checkpoint had left only the previous one")
+
+
+class OutDirLocked(ValueError):
+    """Another run holds the run folder's lock (:func:`lock_out_dir`)."""
+
+
+#: Locks this process holds: resolved folder -> [lock file descriptor, nesting depth].
+_HELD_LOCKS: dict[Path, list[int]] = {}
+
+
+@contextlib.contextmanager
+def lock_out_dir(out_dir: str | os.PathLike) -> Iterator[Path]:
+    """Hold an exclusive lock on the run folder ``out_dir`` (created if missing) for the block.
+
+    ``fcntl.flock`` on ``<out_dir>/run.lock`` (:data:`LOCK_FILE`), non-blocking: a folder locked
+    by another process raises :class:`OutDirLocked` at once, naming the folder and the holder's
+    pid and host as the lock file records them. Re-entrant within one process. The kernel drops
+    the lock when the process ends, so a killed run never leaves a stale one.
+    """
+    folder = Path(out_dir).resolve()
+    held = _HELD_LOCKS.get(folder)
+    if held is not None:
+        held[1] += 1
+        try:
+            yield folder
+        finally:
+            held[1] -= 1
+        return
+    folder.mkdir(parents=True, exist_ok=True)
+    lock = folder / LOCK_FILE
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "unknown (starting)"
+        os.close(fd)
+        raise OutDirLocked(
+            f"{folder} is in use by another run (holder: {holder}; lock {lock}): wait for it to end or "
+            "choose another output folder"
+        ) from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
+    _HELD_LOCKS[folder] = [fd, 1]
+    try:
+        yield folder
+    finally:
+        _HELD_LOCKS.pop(folder)
+        os.close(fd)  # releases the flock
 
 
 def _rows_to_csv(rows: list[dict[str, Any]], fields: Sequence[str] = CSV_FIELDS) -> str:
@@ -359,112 +447,115 @@ def run(
     out = Path(out_dir) if out_dir is not None else None
     budget = {"total_env_steps": total_env_steps, "test_interval": test_interval, "eval_domains": list(eval_domains)}
     spec = json.loads(json.dumps(spec)) if spec is not None else None  # as it reads back from JSON
-    saved = _resumable_state(out, budget, spec) if resume else None
-    algo = algo or config.build_algo()
-    rows: list[dict[str, Any]] = []
-    steps, next_test, wall0 = 0, 0, 0.0
-    updates, episodes = 0, 0
-    if saved is not None:
-        updates = int(saved.get(NUM_GRADIENT_UPDATES, 0))
-        restore_algorithm(algo, out / CHECKPOINT_DIR)  # an unreadable file: ValueError naming it
-        rows, steps, next_test, wall0 = saved["rows"], saved["env_steps"], saved["next_test"], saved["wall_s"]
-        log(f"resumed {out / CHECKPOINT_DIR} at {steps} env steps ({len(rows)} evaluations done)")
-        atomic_write_text(out / EVAL_CSV, _rows_to_csv(rows, fields))
-        if saved["finished"]:
-            return algo, rows
-    start = time.time() - wall0
-    last_print = 0.0
-
-    def checkpoint(*, finished: bool) -> None:
-        if out is None:
-            return
-        state = {
-            **budget,
-            "spec": spec,
-            "rows": rows,
-            "env_steps": steps,
-            "next_test": next_test,
-            NUM_GRADIENT_UPDATES: updates,
-            "wall_s": round(time.time() - start, 1),
-            "finished": finished,
-        }
-        save_checkpoint(algo, out / CHECKPOINT_DIR, run_state=state)
-
-    def evaluate(iteration: int, train_result: Mapping[str, Any]) -> None:
-        ev = algo.evaluate()["env_runners"]
-        per_domain = {}
-        for domain in eval_domains:
-            if domain == "in_domain" and trains_in_domain:
-                per_domain[domain] = ev  # the same module, episodes and seeds: no need to run it twice
-            else:
-                per_domain[domain] = algo.evaluate(domain=domain)["env_runners"]
-        row = {
-            ENV_STEPS: steps,
-            ITERATION: iteration,
-            WALL_S: round(time.time() - start, 1),
-            EVAL_RETURN: ev[TEAM_RETURN_MEAN],
-            EVAL_RETURN_STD: ev[TEAM_RETURN_STD],
-            TRAIN_RETURN: train_result.get(TEAM_RETURN_MEAN, float("nan")),
-            EPSILON_COL: train_result.get(EPSILON, float("nan")),
-        }
-        for domain, res in per_domain.items():
-            mean_col, std_col = domain_columns(domain)
-            row[mean_col], row[std_col] = res[TEAM_RETURN_MEAN], res[TEAM_RETURN_STD]
-        rows.append(row)
-        line = f"[eval] env_steps={steps} team_return={ev[TEAM_RETURN_MEAN]:.2f} +- {ev[TEAM_RETURN_STD]:.2f}"
-        others = [d for d in eval_domains if d != "in_domain" or not trains_in_domain]
-        if others:
-            line += "  " + "  ".join(f"{d}={per_domain[d][TEAM_RETURN_MEAN]:.2f}" for d in others)
-        log(line)
-
-    def after_evaluation() -> None:
-        # Checkpoint first, then the CSV: the checkpoint's rows are the record a resume trusts.
-        checkpoint(finished=steps >= total_env_steps)
+    with lock_out_dir(out) if out is not None else contextlib.nullcontext():
         if out is not None:
+            recover_checkpoint(out, log=log)
+        saved = _resumable_state(out, budget, spec) if resume else None
+        algo = algo or config.build_algo()
+        rows: list[dict[str, Any]] = []
+        steps, next_test, wall0 = 0, 0, 0.0
+        updates, episodes = 0, 0
+        if saved is not None:
+            updates = int(saved.get(NUM_GRADIENT_UPDATES, 0))
+            restore_algorithm(algo, out / CHECKPOINT_DIR)  # an unreadable file: ValueError naming it
+            rows, steps, next_test, wall0 = saved["rows"], saved["env_steps"], saved["next_test"], saved["wall_s"]
+            log(f"resumed {out / CHECKPOINT_DIR} at {steps} env steps ({len(rows)} evaluations done)")
             atomic_write_text(out / EVAL_CSV, _rows_to_csv(rows, fields))
-        if on_evaluation is not None:
-            on_evaluation(rows[-1], None if out is None else out / CHECKPOINT_DIR)
+            if saved["finished"]:
+                return algo, rows
+        start = time.time() - wall0
+        last_print = 0.0
 
-    result: Mapping[str, Any] = {}
-    if saved is None:
-        next_test = test_interval
-        if evaluate_at_start:
-            evaluate(0, result)
-            after_evaluation()
-    while steps < total_env_steps:
-        result = algo.train()
-        steps = int(result["env_runners"]["num_env_steps_sampled_lifetime"])
-        updates = max(updates, int(result.get(NUM_GRADIENT_UPDATES_LIFETIME, 0)))
-        episodes = int(result.get(REPLAY_EPISODES, episodes))
-        now = time.time() - start
-        if now - last_print >= 5.0 or steps >= total_env_steps:
-            last_print = now
-            train_return = result.get(TEAM_RETURN_MEAN, float("nan"))
-            log(
-                f"iter {result['training_iteration']:4d}  env_steps {steps:8d}/{total_env_steps}  "
-                f"{steps / max(now, 1e-9):7.0f} steps/s  train team_return {train_return:9.2f}  "
-                f"epsilon {result.get(EPSILON, float('nan')):.3f}{_learner_summary(result)}"
+        def checkpoint(*, finished: bool) -> None:
+            if out is None:
+                return
+            state = {
+                **budget,
+                "spec": spec,
+                "rows": rows,
+                "env_steps": steps,
+                "next_test": next_test,
+                NUM_GRADIENT_UPDATES: updates,
+                "wall_s": round(time.time() - start, 1),
+                "finished": finished,
+            }
+            save_checkpoint(algo, out / CHECKPOINT_DIR, run_state=state)
+
+        def evaluate(iteration: int, train_result: Mapping[str, Any]) -> None:
+            ev = algo.evaluate()["env_runners"]
+            per_domain = {}
+            for domain in eval_domains:
+                if domain == "in_domain" and trains_in_domain:
+                    per_domain[domain] = ev  # the same module, episodes and seeds: no need to run it twice
+                else:
+                    per_domain[domain] = algo.evaluate(domain=domain)["env_runners"]
+            row = {
+                ENV_STEPS: steps,
+                ITERATION: iteration,
+                WALL_S: round(time.time() - start, 1),
+                EVAL_RETURN: ev[TEAM_RETURN_MEAN],
+                EVAL_RETURN_STD: ev[TEAM_RETURN_STD],
+                TRAIN_RETURN: train_result.get(TEAM_RETURN_MEAN, float("nan")),
+                EPSILON_COL: train_result.get(EPSILON, float("nan")),
+            }
+            for domain, res in per_domain.items():
+                mean_col, std_col = domain_columns(domain)
+                row[mean_col], row[std_col] = res[TEAM_RETURN_MEAN], res[TEAM_RETURN_STD]
+            rows.append(row)
+            line = f"[eval] env_steps={steps} team_return={ev[TEAM_RETURN_MEAN]:.2f} +- {ev[TEAM_RETURN_STD]:.2f}"
+            others = [d for d in eval_domains if d != "in_domain" or not trains_in_domain]
+            if others:
+                line += "  " + "  ".join(f"{d}={per_domain[d][TEAM_RETURN_MEAN]:.2f}" for d in others)
+            log(line)
+
+        def after_evaluation() -> None:
+            # Checkpoint first, then the CSV: the checkpoint's rows are the record a resume trusts.
+            checkpoint(finished=steps >= total_env_steps)
+            if out is not None:
+                atomic_write_text(out / EVAL_CSV, _rows_to_csv(rows, fields))
+            if on_evaluation is not None:
+                on_evaluation(rows[-1], None if out is None else out / CHECKPOINT_DIR)
+
+        result: Mapping[str, Any] = {}
+        if saved is None:
+            next_test = test_interval
+            if evaluate_at_start:
+                evaluate(0, result)
+                after_evaluation()
+        while steps < total_env_steps:
+            result = algo.train()
+            steps = int(result["env_runners"]["num_env_steps_sampled_lifetime"])
+            updates = max(updates, int(result.get(NUM_GRADIENT_UPDATES_LIFETIME, 0)))
+            episodes = int(result.get(REPLAY_EPISODES, episodes))
+            now = time.time() - start
+            if now - last_print >= 5.0 or steps >= total_env_steps:
+                last_print = now
+                train_return = result.get(TEAM_RETURN_MEAN, float("nan"))
+                log(
+                    f"iter {result['training_iteration']:4d}  env_steps {steps:8d}/{total_env_steps}  "
+                    f"{steps / max(now, 1e-9):7.0f} steps/s  train team_return {train_return:9.2f}  "
+                    f"epsilon {result.get(EPSILON, float('nan')):.3f}{_learner_summary(result)}"
+                )
+            evaluated = steps >= next_test or steps >= total_env_steps
+            if evaluated:
+                evaluate(result["training_iteration"], result)
+                while next_test <= steps:  # one row per interval reached, however far one iteration went
+                    next_test += test_interval
+                after_evaluation()
+            if steps < total_env_steps and stop is not None and (reason := stop()):
+                if not evaluated:
+                    checkpoint(finished=False)
+                raise RunInterrupted(reason, env_steps=steps, checkpoint=None if out is None else out / CHECKPOINT_DIR)
+        if updates == 0:
+            message = zero_updates_message(
+                env_steps=steps, episodes=episodes, train_batch_size=int(config.train_batch_size)
             )
-        evaluated = steps >= next_test or steps >= total_env_steps
-        if evaluated:
-            evaluate(result["training_iteration"], result)
-            while next_test <= steps:  # one row per interval reached, however far one iteration went
-                next_test += test_interval
-            after_evaluation()
-        if steps < total_env_steps and stop is not None and (reason := stop()):
-            if not evaluated:
-                checkpoint(finished=False)
-            raise RunInterrupted(reason, env_steps=steps, checkpoint=None if out is None else out / CHECKPOINT_DIR)
-    if updates == 0:
-        message = zero_updates_message(
-            env_steps=steps, episodes=episodes, train_batch_size=int(config.train_batch_size)
-        )
-        where = f"{out}: " if out is not None else ""
-        log(f"WARNING: {where}{message}")
-        warnings.warn(where + message, ZeroUpdatesWarning, stacklevel=2)
-    if out is not None:
-        log(f"checkpoint: {out / CHECKPOINT_DIR}")
-    return algo, rows
+            where = f"{out}: " if out is not None else ""
+            log(f"WARNING: {where}{message}")
+            warnings.warn(where + message, ZeroUpdatesWarning, stacklevel=2)
+        if out is not None:
+            log(f"checkpoint: {out / CHECKPOINT_DIR}")
+        return algo, rows
 
 
 #: Learner metrics of the progress line, in its order (absent ones, e.g. before the first update, left out).

@@ -13,7 +13,11 @@ SIGINT / SIGTERM stop the run cleanly: it saves a checkpoint, prints the command
 and exits with 130 / 143. ``--resume`` continues the run in ``--out`` from its last checkpoint
 (env steps, epsilon, target-network clock, evaluation rows); the arguments must be the same as
 the run's first start, else it is refused with the differences. An ``--out`` holding a run is
-refused without ``--resume``. Exit codes: 0 done, 1 error, 2 bad arguments, 130/143 interrupted.
+refused without ``--resume``. The run holds an exclusive lock on ``--out`` (``<out>/run.lock``,
+:func:`rllib_ff.experiment.lock_out_dir`) from before that check to its end: a second run started
+on the same ``--out`` meanwhile is refused at once, naming the folder and the holder's pid. A
+checkpoint left half-swapped by a crash (``.checkpoint.old``) is repaired first, with a message.
+Exit codes: 0 done, 1 error, 2 bad arguments, 130/143 interrupted.
 
 ``--num-gpus-per-learner 1`` trains the learner (in this process) on the GPU (RLlib's
 ``num_gpus_per_learner``); refused when torch sees no CUDA device. Env runners and evaluation
@@ -23,11 +27,13 @@ episodes stay on CPUs; a resource choice, so ``--resume`` may change it.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import shlex
 import signal
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
@@ -38,13 +44,20 @@ from rllib_ff.configs import METHODS, load_defaults, parse_set_items
 from rllib_ff.experiment import (
     CHECKPOINT_DIR,
     EVAL_CSV,
+    OutDirLocked,
     RunInterrupted,
     build_config,
     check_writable_dir,
     init_ray,
+    lock_out_dir,
+    old_checkpoint_path,
+    recover_checkpoint,
     run,
 )
 from rllib_ff.metrics import EVAL_RETURN
+
+if TYPE_CHECKING:
+    from rllib_ff.qmix.qmix import QMIXConfig
 
 #: Exit status of a run stopped by a signal: 128 + the signal's number, as a shell reports it.
 SIGNAL_EXIT = {signal.SIGINT: 130, signal.SIGTERM: 143}
@@ -65,15 +78,21 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def check_out(p: argparse.ArgumentParser, out: Path, *, resume: bool) -> None:
+    """``p.error`` unless ``out`` holds a run exactly when ``resume`` asks for one."""
+    has_run = (out / CHECKPOINT_DIR).exists() or (out / EVAL_CSV).exists()
+    if has_run and not resume:
+        p.error(f"--out {out} already holds a run: continue it with --resume, or choose another --out")
+    if resume and not (out / CHECKPOINT_DIR).is_dir():
+        p.error(f"--resume: {out / CHECKPOINT_DIR} does not exist (nothing to continue)")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = parser()
     args = p.parse_args(argv)
     out = Path(args.out)
-    has_run = (out / CHECKPOINT_DIR).exists() or (out / EVAL_CSV).exists()
-    if has_run and not args.resume:
-        p.error(f"--out {out} already holds a run: continue it with --resume, or choose another --out")
-    if args.resume and not (out / CHECKPOINT_DIR).is_dir():
-        p.error(f"--resume: {out / CHECKPOINT_DIR} does not exist (nothing to continue)")
+    if not (args.resume and old_checkpoint_path(out / CHECKPOINT_DIR).is_dir()):  # repaired under the lock below
+        check_out(p, out, resume=args.resume)  # fails in a second, before anything is built or created
     if args.num_gpus_per_learner > 0:
         import torch
 
@@ -99,6 +118,27 @@ def main(argv: list[str] | None = None) -> int:
         config.validate()  # before Ray starts: a bad --set fails in a second, naming the field
     except ValueError as e:
         p.error(str(e))
+    with contextlib.ExitStack() as held:
+        try:
+            held.enter_context(lock_out_dir(out))  # held until the run ends: a second run here is refused
+        except OutDirLocked as e:
+            p.error(f"--out: {e}")
+        recover_checkpoint(out, log=lambda line: print(line, file=sys.stderr))
+        check_out(p, out, resume=args.resume)  # again, under the lock: no other run started meanwhile
+        return _train(args, out, config, overrides, steps=steps, interval=interval, argv=argv)
+
+
+def _train(
+    args: argparse.Namespace,
+    out: Path,
+    config: QMIXConfig,
+    overrides: dict,
+    *,
+    steps: int,
+    interval: int,
+    argv: list[str] | None,
+) -> int:
+    """Train (``--out`` locked and checked by ``main``); the exit status."""
     spec = {
         "env": args.env,
         "method": args.method,
