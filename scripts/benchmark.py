@@ -9,7 +9,10 @@ Writes ``<out>/<name>/``: ``results.csv``, ``curves.csv``, ``table.md``, ``iqm.m
 scheduled) and a run killed mid-training is trained again from its start, so an interrupted
 benchmark continues where it stopped (also across sessions: the finished runs' folders are all it
 needs). ``--only-report`` rebuilds the report from the finished runs there (no training, no
-evaluation). The plan schema and how every number is computed: ``rllib_ff/benchmark/__init__.py``.
+evaluation) after checking each run's ``run.json`` and ``final_eval.json`` against the plan
+(budget, overrides, eval domains, final-evaluation episodes and seed): data of another plan, or
+damaged files, are an argparse-style error naming the run, the file and the field (exit 2).
+The plan schema and how every number is computed: ``rllib_ff/benchmark/__init__.py``.
 
 Every run to train is a Ray Tune trial (``rllib_ff/benchmark/trials.py``) taking 1 + ``--num-env-runners``
 CPUs and ``--num-gpus-per-learner`` GPUs, and Tune runs as many at once as Ray fits (at most
@@ -64,7 +67,10 @@ def main(argv: list[str] | None = None) -> int:
         p.error(str(e))
     start = time.time()
     if args.only_report:
-        paths = write_reports(plan, os.path.join(args.out, plan.name), allow_missing=True)
+        try:
+            paths = write_reports(plan, os.path.join(args.out, plan.name), allow_missing=True)
+        except ValueError as e:  # damaged files, runs that are not the plan's, no finished run
+            p.error(str(e))
         print(f"wrote {len(paths)} files in {os.path.join(args.out, plan.name)}")
         return 0
     import ray

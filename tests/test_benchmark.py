@@ -293,6 +293,7 @@ def fake_runs(bench: Path, plan: bm.Plan, rng: np.random.Generator, skip: tuple 
         returns = {d: rng.normal(-100, 10, plan.evaluation.episodes).tolist() for d in bm.EVAL_DOMAINS}
         done = {"episodes": plan.evaluation.episodes, "seed": plan.evaluation.seed, "returns": returns}
         (out / bm.FINAL_EVAL).write_text(json.dumps(done))
+        (out / bm.RUN_SPEC).write_text(json.dumps(plan.run_spec(env, method, seed)))
         rows = {"env_steps": [0, 400, 800]}
         for c in CSV_FIELDS[1:]:
             rows[c] = [0.0, 1.0, 2.0]
@@ -326,6 +327,41 @@ def test_write_reports_from_fake_runs(tmp_path: Path) -> None:
     os.remove(bench / bm.TABLE_MD)
     assert load_script("benchmark").main([str(plan.source), "--out", str(tmp_path / "out"), "--only-report"]) == 0
     assert (bench / bm.TABLE_MD).is_file()
+
+
+@pytest.mark.parametrize(
+    ("edit", "words"),
+    [
+        (
+            {"budget": {"total_env_steps": 2000, "test_interval": 400, "test_episodes": 2}},
+            ["budget.total_env_steps", "2000", "800"],
+        ),
+        ({"overrides": {"lr": 0.001}}, ["run.overrides.lr", "None", "0.001"]),
+        ({"eval": {"episodes": 7, "seed": 50000}}, ["final_eval.episodes", "7", "3", bm.FINAL_EVAL]),
+        ({"eval": {"episodes": 3, "seed": 9}}, ["final_eval.seed", "9", "50000"]),
+    ],
+)
+def test_only_report_refuses_data_of_another_plan(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], edit: dict, words: list[str]
+) -> None:
+    """Runs made under one plan, reported with a plan whose budget, overrides or final evaluation
+    changed: ``collect`` names the run, the field and both values; ``--only-report`` exits 2 with it."""
+    made = {**GOOD_PLAN, "budget": {"total_env_steps": 800, "test_interval": 400, "test_episodes": 2}}
+    made["eval"] = {"episodes": 3, "seed": 50000}
+    plan = bm.load_plan(write_plan(tmp_path, made))
+    bench = tmp_path / "out" / plan.name
+    fake_runs(bench, plan, np.random.default_rng(0))
+    changed = bm.load_plan(write_plan(tmp_path, {**made, **edit}))
+    with pytest.raises(ValueError) as info:
+        bm.collect(changed, bench)
+    msg = str(info.value)
+    assert msg.startswith(f"run spread/qmix_mlp/seed0 does not match plan {changed.source}: "), msg
+    assert all(w in msg for w in words), msg
+    with pytest.raises(SystemExit) as code:
+        load_script("benchmark").main([str(changed.source), "--out", str(tmp_path / "out"), "--only-report"])
+    err = capsys.readouterr().err
+    assert code.value.code == 2 and "error: run " in err and words[0] in err and "Traceback" not in err, err
+    assert not (bench / bm.TABLE_MD).exists(), "no report labelled with the new plan's numbers"
 
 
 def test_uncertainty_points_and_slope_from_results_csv(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -86,7 +86,10 @@ atomically, into ``<out>/<name>/``:
 
 Plots use matplotlib's Agg backend through ``matplotlib.figure.Figure`` (no pyplot, no display).
 ``write_reports(plan, out, allow_missing=True)`` (``--only-report``) reports the finished runs
-present and names the missing ones.
+present and names the missing ones; every run it reports must be the plan's (``run.json`` equal to
+:meth:`Plan.run_spec`, ``final_eval.json`` with the plan's episodes and seed), else a ``ValueError``
+names the run, the field, the plan's value and the data's
+(:func:`~rllib_ff.benchmark.report.check_run_against_plan`).
 
 Modules (each imports only those before it): ``plan`` (the schema: :class:`Plan`,
 :func:`parse_plan`, :func:`load_plan`, and the run folders' layout, :func:`run_dir`), ``stats``

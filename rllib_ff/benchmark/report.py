@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from rllib_ff.benchmark.plan import EVAL_DOMAINS, FINAL_EVAL, OOD_DOMAINS, Plan, benchmark_label, run_dir
+from rllib_ff.benchmark.plan import EVAL_DOMAINS, FINAL_EVAL, OOD_DOMAINS, RUN_SPEC, Plan, benchmark_label, run_dir
 from rllib_ff.benchmark.plots import plot_boxplot, plot_curves, plot_uncertainty
 from rllib_ff.benchmark.stats import BOOTSTRAP_RESAMPLES, difference_summary, iqm_summary, seed_summary
 from rllib_ff.configs import is_int
@@ -168,10 +168,51 @@ def read_eval_csv(path: Path, columns: Sequence[str]) -> pd.DataFrame:
     return ev
 
 
+def _differences(want: object, have: object, field: str) -> list[tuple[str, object, object]]:
+    """``(field, plan's value, data's value)`` for every leaf where ``have`` differs from ``want``."""
+    if isinstance(want, dict) and isinstance(have, dict):
+        keys = list(want) + [k for k in have if k not in want]
+        return [d for k in keys for d in _differences(want.get(k), have.get(k), f"{field}.{k}")]
+    return [] if want == have else [(field, want, have)]
+
+
+def check_run_against_plan(plan: Plan, env: str, method: str, seed: int, out: Path, done: Mapping) -> None:
+    """``ValueError`` unless the run in ``out`` is the one ``plan`` describes: its ``run.json``
+    (env, method, seed, budget, overrides, eval domains) equals :meth:`Plan.run_spec` and its
+    final evaluation (``done``) has the plan's episodes and seed. The message names the run, the
+    file, the field, the plan's value and the data's, so a report is never labelled with a plan's
+    numbers that its data do not have."""
+    name = f"{env}/{method}/seed{seed}"
+    spec_path = out / RUN_SPEC
+    try:
+        recorded = json.loads(spec_path.read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"run {name}: {spec_path} is missing or not readable JSON ({type(e).__name__}: {e})") from e
+    wanted = json.loads(json.dumps(plan.run_spec(env, method, seed)))
+    ev = plan.evaluation
+    found = [(spec_path, *d) for d in _differences(wanted, recorded, "run")]
+    found += [
+        (out / FINAL_EVAL, *d)
+        for d in _differences(
+            {"episodes": ev.episodes, "seed": ev.seed}, {k: done.get(k) for k in ("episodes", "seed")}, "final_eval"
+        )
+    ]
+    if found:
+        details = "; ".join(
+            f"{path}: {field} is {have!r} in the data, {want!r} in the plan" for path, field, want, have in found
+        )
+        raise ValueError(
+            f"run {name} does not match plan {plan.source}: {details}. Report it with the plan it was run with, "
+            "or run the plan again into another --out"
+        )
+
+
 def collect(plan: Plan, bench_dir: Path) -> tuple[pd.DataFrame, pd.DataFrame, list[str]]:
     """``(results, curves, missing)`` from the run folders (frames as ``results.csv`` / ``curves.csv``);
     a damaged ``final_eval.json`` or ``eval.csv`` is a ``ValueError`` naming the file
-    (:func:`read_final_eval`, :func:`read_eval_csv`)."""
+    (:func:`read_final_eval`, :func:`read_eval_csv`), a run that is not the plan's (another budget,
+    overrides, eval domains, final-evaluation episodes or seed) one naming the run, field and both
+    values (:func:`check_run_against_plan`)."""
     from rllib_ff.experiment import EVAL_CSV, domain_columns
 
     results, curves, missing = [], [], []
@@ -183,6 +224,7 @@ def collect(plan: Plan, bench_dir: Path) -> tuple[pd.DataFrame, pd.DataFrame, li
             missing.append(f"{env}/{method}/seed{seed}")
             continue
         done = read_final_eval(path)
+        check_run_against_plan(plan, env, method, seed, out, done)
         ev = read_eval_csv(out / EVAL_CSV, columns)
         env_steps = int(ev[ENV_STEPS].iloc[-1])
         for d in EVAL_DOMAINS:
