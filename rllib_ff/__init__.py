@@ -5,7 +5,8 @@
   checkpoint's (or a live QMIX algorithm's) agent module in any MPEv2 domain, by default on the
   episodes ``algo.evaluate()`` plays (``rllib_ff.evaluation``).
 
-Importing the package registers the ``"mpev2/<env>"`` env ids with ``ray.tune``.
+Importing the package registers the ``"mpev2/<env>"`` env ids with ``ray.tune`` and filters the
+known-harmless Ray/RLlib warnings (``rllib_ff.logs``).
 """
 
 from __future__ import annotations
@@ -13,7 +14,10 @@ from __future__ import annotations
 from mpev2 import register_rllib_envs
 
 from rllib_ff.evaluation import EvalResult, evaluate
+from rllib_ff.logs import install_log_filters
 from rllib_ff.qmix.qmix import QMIX, QMIXConfig
+
+install_log_filters()  # the warnings come when a config is validated or built, not at import
 
 register_rllib_envs()
 

@@ -79,6 +79,7 @@ from rllib_ff.configs import (
     load_defaults,
     training_overrides,
 )
+from rllib_ff.logs import progress_text
 from rllib_ff.metrics import (
     ENV_STEPS,
     EVAL_RETURN,
@@ -465,6 +466,7 @@ def run(
                 return algo, rows
         start = time.time() - wall0
         last_print = 0.0
+        since = (wall0, steps)  # a resumed run's rate counts from where it resumed
 
         def checkpoint(*, finished: bool) -> None:
             if out is None:
@@ -502,11 +504,19 @@ def run(
                 mean_col, std_col = domain_columns(domain)
                 row[mean_col], row[std_col] = res[TEAM_RETURN_MEAN], res[TEAM_RETURN_STD]
             rows.append(row)
-            line = f"[eval] env_steps={steps} team_return={ev[TEAM_RETURN_MEAN]:.2f} +- {ev[TEAM_RETURN_STD]:.2f}"
+            line = f"[eval] env_steps={steps}/{total_env_steps} team_return={ev[TEAM_RETURN_MEAN]:.2f}"
+            line += f" +- {ev[TEAM_RETURN_STD]:.2f}"
             others = [d for d in eval_domains if d != "in_domain" or not trains_in_domain]
             if others:
                 line += "  " + "  ".join(f"{d}={per_domain[d][TEAM_RETURN_MEAN]:.2f}" for d in others)
+            if steps:
+                line += "  (" + progress(time.time() - start) + ")"
             log(line)
+
+        def progress(now: float) -> str:
+            return progress_text(
+                elapsed_s=now, done=steps, total=total_env_steps, since_s=since[0], since_done=since[1]
+            )
 
         def after_evaluation() -> None:
             # Checkpoint first, then the CSV: the checkpoint's rows are the record a resume trusts.
@@ -533,7 +543,7 @@ def run(
                 train_return = result.get(TEAM_RETURN_MEAN, float("nan"))
                 log(
                     f"iter {result['training_iteration']:4d}  env_steps {steps:8d}/{total_env_steps}  "
-                    f"{steps / max(now, 1e-9):7.0f} steps/s  train team_return {train_return:9.2f}  "
+                    f"{progress(now)}  train team_return {train_return:9.2f}  "
                     f"epsilon {result.get(EPSILON, float('nan')):.3f}{_learner_summary(result)}"
                 )
             evaluated = steps >= next_test or steps >= total_env_steps

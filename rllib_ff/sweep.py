@@ -28,6 +28,12 @@ the checkpoint recorded there; Tune saves that state at least every 10 s and aft
 ``num_to_keep`` (2) checkpoints of a trial, so a driver killed between two saves redoes at most
 the intervals reported since the last save. Logs: Tune's CSV
 (``progress.csv``), JSON and TensorBoard files per trial under ``<storage>/<name>/``.
+
+Console: each trial prints its evaluations, prefixed with the trial's name, with elapsed time,
+env steps/s and the ETA to its budget (:func:`rllib_ff.logs.progress_text`); Tune's own console
+output is ``verbose=0`` by default (Ray 2.60's output engine ignores a ``ProgressReporter`` and at
+``verbose=1`` prints every trial's whole config and result dict; ``make_tuner(verbose=1 | 2)``
+brings it back). :func:`format_summary` is the ranked table printed at the end.
 """
 
 from __future__ import annotations
@@ -190,13 +196,24 @@ def qmix_trial(params: Mapping[str, Any]) -> None:
             resume=checkpoint is not None,
             on_evaluation=report,
             evaluate_at_start=False,
-            log=lambda line: None,  # Tune reports the progress
+            log=_trial_log(tune.get_context().get_trial_name() or "trial"),
         )
         algo.stop()
         if not reported and rows:  # finished before an interruption: report its last point again
             tune.report(trial_metrics(rows[-1], ctx["eval_domains"]))
     finally:
         shutil.rmtree(out, ignore_errors=True)
+
+
+def _trial_log(name: str) -> Any:
+    """A trial's log: its evaluation lines (not every iteration's), prefixed with ``name``, to stderr."""
+    import sys
+
+    def log(line: str) -> None:
+        if not line.startswith("iter "):
+            print(f"[{name}] {line}", file=sys.stderr, flush=True)
+
+    return log
 
 
 def trial_resources(*, num_env_runners: int, num_gpus_per_learner: float = 0) -> Any:
@@ -220,19 +237,13 @@ def _run_config(cfg: SweepConfig, *, storage: str | os.PathLike, name: str, max_
     from ray import tune
     from ray.tune.logger import CSVLoggerCallback, JsonLoggerCallback, TBXLoggerCallback
 
-    reporter = tune.CLIReporter(
-        metric_columns={ENV_STEPS: "env steps", EVAL_RETURN: "eval return", TRAIN_RETURN: "train return"},
-        parameter_columns=sorted(cfg.search_space),
-        max_report_frequency=30,
-    )
     return tune.RunConfig(
         name=name,
         storage_path=str(Path(storage).resolve()),
         failure_config=tune.FailureConfig(max_failures=max_failures),
         checkpoint_config=tune.CheckpointConfig(num_to_keep=2),
         callbacks=[CSVLoggerCallback(), JsonLoggerCallback(), TBXLoggerCallback()],
-        progress_reporter=reporter,
-        verbose=verbose,
+        verbose=verbose,  # 0: the trials' own lines only (see the module docstring)
     )
 
 
@@ -246,7 +257,7 @@ def make_tuner(
     num_gpus_per_learner: float = 0,
     max_failures: int = 2,
     max_concurrent_trials: int | None = None,
-    verbose: int = 1,
+    verbose: int = 0,
 ) -> Any:
     """A Tuner for ``cfg``: ``num_samples`` trials of :func:`qmix_trial` (see the module docstring)."""
     from ray import tune
@@ -327,3 +338,19 @@ def summarize(results: Any, cfg: SweepConfig) -> list[dict[str, Any]]:
     sign = -1.0 if cfg.mode == "max" else 1.0
     rows.sort(key=lambda row: (row[cfg.metric] is None, sign * (row[cfg.metric] or 0.0)))
     return rows
+
+
+def format_summary(rows: Sequence[Mapping[str, Any]], cfg: SweepConfig) -> list[str]:
+    """The ranked trials as text lines: a header, then one line per trial (:func:`summarize`'s rows).
+
+    Each column is as wide as its longest entry (header or value) and columns are two spaces apart,
+    so long names (``rnn_hidden_dim``) never run into their neighbours.
+    """
+    keys = sorted(cfg.search_space)
+    header = [*keys, ENV_STEPS, "metric", "status"]
+    table = [header]
+    for r in rows:
+        metric = "nan" if r[cfg.metric] is None else f"{r[cfg.metric]:.2f}"
+        table.append([*(str(r[k]) for k in keys), str(r[ENV_STEPS]), metric, str(r["status"])])
+    widths = [max(len(line[j]) for line in table) for j in range(len(header))]
+    return ["  ".join(cell.rjust(w) for cell, w in zip(line, widths)).rstrip() for line in table]

@@ -15,7 +15,8 @@ exists without ``--resume`` is refused (nothing is overwritten).
 Local runs start Ray with ``--num-cpus`` CPUs (default: all); with ``RAY_ADDRESS`` set the sweep
 runs on that Ray cluster, trials spread over its nodes. ``--num-gpus-per-learner`` puts each
 trial's learner on that many GPUs (RLlib's ``num_gpus_per_learner``; fractions share one GPU).
-Prints a progress table while running and the trials ranked by ``--metric`` at the end (also
+Prints each trial's evaluations with elapsed time, steps/s and ETA while running (``--verbose 1``
+or ``2`` adds Tune's own status output) and the trials ranked by ``--metric`` at the end (also
 written to ``<storage>/<name>/summary.json``).
 """
 
@@ -33,7 +34,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 from rllib_ff.cli import non_negative_float, non_negative_int, positive_int
 from rllib_ff.configs import METRICS, load_sweep_config
 from rllib_ff.experiment import atomic_write_text, init_ray
-from rllib_ff.sweep import check_resources, make_tuner, restore_tuner, smoke_config, summarize
+from rllib_ff.sweep import check_resources, format_summary, make_tuner, restore_tuner, smoke_config, summarize
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -50,6 +51,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--num-cpus", type=positive_int, default=None, help="local Ray CPUs (ignored with RAY_ADDRESS)")
     p.add_argument("--max-failures", type=non_negative_int, default=2, help="retries per trial from its checkpoint")
     p.add_argument("--max-concurrent", type=positive_int, default=None, help="trials at once (default: as fit)")
+    p.add_argument(
+        "--verbose", type=int, choices=(0, 1, 2), default=0, help="Tune's console output (0: the trials' lines only)"
+    )
     args = p.parse_args(argv)
     try:
         cfg = load_sweep_config(args.config)
@@ -89,18 +93,15 @@ def main(argv: list[str] | None = None) -> int:
                 num_gpus_per_learner=args.num_gpus_per_learner,
                 max_failures=args.max_failures,
                 max_concurrent_trials=args.max_concurrent,
+                verbose=args.verbose,
             )
         results = tuner.fit()
     finally:
         ray.shutdown()
     rows = summarize(results, cfg)
     atomic_write_text(experiment / "summary.json", json.dumps({"metric": cfg.metric, "trials": rows}, indent=1))
-    keys = sorted(cfg.search_space)
     print(f"\n{cfg.env} / {cfg.method}: {len(rows)} trials ranked by {cfg.metric} ({cfg.mode})")
-    print("".join(f"{k:>14}" for k in [*keys, "env_steps", "metric", "status"]))
-    for r in rows:
-        metric = "nan" if r[cfg.metric] is None else f"{r[cfg.metric]:.2f}"
-        print("".join(f"{r[k]!s:>14}" for k in keys) + f"{r['env_steps']!s:>14}{metric:>14}{r['status']:>14}")
+    print("\n".join(format_summary(rows, cfg)))
     failed = [r for r in rows if r["status"] != "ok"]
     if failed:
         print(f"\n{len(failed)} of {len(rows)} trials did not finish their budget:", file=sys.stderr)
