@@ -90,6 +90,25 @@ METHODS: Mapping[str, Mapping[str, Any]] = MappingProxyType(
     }
 )
 
+#: How each method is named in figures and legends (the one table of display names).
+DISPLAY_NAMES: Mapping[str, str] = MappingProxyType(
+    {
+        "qmix_mlp": "QMIX-MLP",
+        "qmix_attention": "QMIX-Attention",
+        "ff_mlp": "FF-MLP",
+        "ff_attention": "FF-Attention",
+        "ff_mlp_noda": "FF-MLP (no DA)",
+        "ff_attention_noda": "FF-Attention (no DA)",
+        "refil": "REFIL",
+        "ff_refil": "FF-REFIL",
+    }
+)
+
+
+def display_name(method: str) -> str:
+    """``method``'s name in figures (:data:`DISPLAY_NAMES`; a name not in it is shown as it is)."""
+    return DISPLAY_NAMES.get(method, method)
+
 
 def check_method(method: str) -> Mapping[str, Any]:
     if method not in METHODS:

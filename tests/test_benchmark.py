@@ -364,6 +364,35 @@ def test_only_report_refuses_data_of_another_plan(
     assert not (bench / bm.TABLE_MD).exists(), "no report labelled with the new plan's numbers"
 
 
+def test_figures_name_methods_label_the_band_and_keep_std_nonnegative(tmp_path: Path) -> None:
+    """Read from the matplotlib objects: display names in legends and ticks, the band's seeds in the
+    y label, a symlog axis where early values dwarf the final ones, no uncertainty line below 0, and
+    titles that say each thing once."""
+    plan = bm.load_plan(write_plan(tmp_path, {**GOOD_PLAN, "envs": ["spread", "tag"], "seeds": [0, 1, 2]}))
+    bench = tmp_path / "out" / plan.name
+    fake_runs(bench, plan, np.random.default_rng(5))
+    results, curves, _ = bm.collect(plan, bench)
+    tag = curves["env"] == "tag"  # Tag's shape: -20000 early, a few hundred at the end
+    curves.loc[tag, "team_return_mean"] = (
+        np.where(curves.loc[tag, "point"] == 0, -20000.0, -300.0) + curves.loc[tag, "seed"]
+    )
+    fig = bm_plots.curves_figure(plan, curves)
+    axes = fig.axes
+    assert [t.get_text() for t in fig.legends[0].get_texts()] == ["QMIX-MLP", "FF-MLP"]
+    assert all("±1 std" in ax.get_ylabel() and "over 3 seeds" in ax.get_ylabel() for ax in axes)
+    scales = {ax.get_title(): ax.get_yscale() for ax in axes}
+    assert scales == {"spread OOD1": "linear", "spread OOD2": "linear", "tag OOD1": "symlog", "tag OOD2": "symlog"}
+    fig = bm_plots.uncertainty_figure(plan, results)
+    scatter, box = fig.axes[:2]
+    assert all(min(line.get_ydata()) >= 0 for line in scatter.get_lines()) and scatter.get_ylim()[0] == 0
+    labels = [t.get_text() for t in scatter.get_legend().get_texts()]
+    assert labels[0].startswith("QMIX-MLP (") and labels[1].startswith("FF-MLP (")
+    assert [t.get_text() for t in box.get_xticklabels()] == ["QMIX-MLP", "FF-MLP"]
+    for ax in fig.axes:  # no title repeats a part of itself, e.g. "qmix_attention (qmix_attention)"
+        words = re.findall(r"[\w-]+", ax.get_title())
+        assert not any(f"{w} ({w})" in ax.get_title() for w in words)
+
+
 def test_uncertainty_points_and_slope_from_results_csv(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """``uncertainty.png``'s points and slopes, recomputed from ``results.csv`` (pandas, numpy.polyfit)."""
     plan = bm.load_plan(write_plan(tmp_path, {**GOOD_PLAN, "envs": ["spread", "tag"], "seeds": [0, 1, 2]}))

@@ -1,4 +1,14 @@
-"""The report's plots (see :mod:`rllib_ff.benchmark`): matplotlib's Agg backend, no pyplot."""
+"""The report's plots (see :mod:`rllib_ff.benchmark`): matplotlib's Agg backend, no pyplot.
+
+Methods appear by their display names (:func:`rllib_ff.configs.display_name`: ``QMIX-MLP``,
+``FF-MLP``, ...). ``curves.png``: per benchmark the mean over seeds of the periodic greedy
+evaluations, the band ±1 std over seeds (the axis label says over how many); a panel whose values
+dwarf its final means (Tag: -20000 early, a few hundred at the end) gets a symlog
+y axis (linear near 0, logarithmic beyond), so the final gap stays visible. ``uncertainty.png``:
+the least-squares lines are drawn only where they are >= 0 (a std is never negative).
+:func:`curves_figure` / :func:`uncertainty_figure` build the figures that the ``plot_*`` functions
+save (a test reads labels and lines from them).
+"""
 
 from __future__ import annotations
 
@@ -11,6 +21,10 @@ import pandas as pd
 
 from rllib_ff.benchmark.plan import OOD_DOMAINS, Plan, benchmark_label
 from rllib_ff.benchmark.stats import curve_summary, fit_slope, per_seed_means, uncertainty_points
+from rllib_ff.configs import display_name
+
+#: A panel whose largest |value| exceeds this many times its median |final mean| gets a symlog y axis.
+SYMLOG_SPAN_RATIO = 20.0
 
 
 def _figure(plan: Plan, title: str) -> tuple[Any, np.ndarray]:
@@ -39,34 +53,64 @@ def _save_png(fig: Any, path: Path) -> None:
         fig.savefig(tmp, format="png", dpi=110)
 
 
+def _seeds_text(counts: Sequence[int]) -> str:
+    lo, hi = (min(counts), max(counts)) if len(counts) else (0, 0)
+    return f"{lo} seed{'s' if hi != 1 else ''}" if lo == hi else f"{lo}-{hi} seeds"
+
+
+def symlog_threshold(values: np.ndarray, finals: np.ndarray) -> float | None:
+    """The symlog axis' linear range for a panel (see the module docstring), or None for a linear axis:
+    when the largest ``|value|`` (bands included) exceeds :data:`SYMLOG_SPAN_RATIO` times the median
+    ``|final mean|`` (each method's last point), a power of ten about the size of the final values."""
+    values, finals = values[np.isfinite(values)], finals[np.isfinite(finals)]
+    if not len(values) or not len(finals):
+        return None
+    final = max(float(np.median(np.abs(finals))), 1.0)
+    if np.abs(values).max() <= SYMLOG_SPAN_RATIO * final:
+        return None
+    return float(10 ** np.floor(np.log10(final)))
+
+
 def plot_curves(plan: Plan, curves: pd.DataFrame, path: Path) -> Path:
     """``curves.png`` (see the module docstring)."""
+    _save_png(curves_figure(plan, curves), path)
+    return path
+
+
+def curves_figure(plan: Plan, curves: pd.DataFrame) -> Any:
+    """The figure of ``curves.png``."""
     fig, axes = _figure(plan, f"{plan.name}: greedy team return during in-domain training, OOD evaluation")
     colors = _colors(plan.methods)
     summary = curve_summary(curves) if len(curves) else curves
     for (r, env), (c, domain) in ((x, y) for x in enumerate(plan.envs) for y in enumerate(OOD_DOMAINS)):
         ax = axes[r, c]
+        seeds, values, finals = [], [], []
         for m in plan.methods:
             s = summary[(summary["env"] == env) & (summary["domain"] == domain) & (summary["method"] == m)]
             if s.empty:
                 continue
             s = s.sort_values("point")
             x, y, sd = s["env_steps"].to_numpy(), s["mean"].to_numpy(), s["std"].to_numpy()
-            ax.plot(x, y, color=colors[m], label=m, marker="o", markersize=3)
+            ax.plot(x, y, color=colors[m], label=display_name(m), marker="o", markersize=3)
             ax.fill_between(x, y - sd, y + sd, color=colors[m], alpha=0.2, linewidth=0)
+            seeds.append(int(s["n_seeds"].max()))
+            values += [y - sd, y + sd]
+            finals.append(y[-1])
         ax.set_title(benchmark_label(env, domain))
         ax.set_xlabel("env steps")
-        ax.set_ylabel("team return")
+        ax.set_ylabel(f"team return (mean, band ±1 std\nover {_seeds_text(seeds)})")
+        if values and (linthresh := symlog_threshold(np.concatenate(values), np.array(finals))):
+            ax.set_yscale("symlog", linthresh=linthresh)
+            ax.set_ylabel(ax.get_ylabel() + f"; symlog, linear within ±{linthresh:g}")
         ax.grid(alpha=0.3)
     by_label = {}  # one legend entry per method, from whichever subplot has it
     for ax in axes.ravel():
         for h, label in zip(*ax.get_legend_handles_labels()):
             by_label.setdefault(label, h)
-    handles = [by_label[m] for m in plan.methods if m in by_label]
+    handles = [by_label[display_name(m)] for m in plan.methods if display_name(m) in by_label]
     if handles:
         fig.legend(handles=handles, loc="outside lower center", ncols=min(len(handles), 6))
-    _save_png(fig, path)
-    return path
+    return fig
 
 
 def _method_boxes(
@@ -86,7 +130,7 @@ def _method_boxes(
         for vals, i in zip(data, pos):
             x = i + (jitter.uniform(-0.08, 0.08, len(vals)) if jitter is not None else np.zeros(len(vals)))
             ax.scatter(x, vals, color=colors[plan.methods[i]], s=14, zorder=3)
-    ax.set_xticks(range(len(plan.methods)), plan.methods, rotation=20)
+    ax.set_xticks(range(len(plan.methods)), [display_name(m) for m in plan.methods], rotation=20)
     ax.set_xlim(-0.6, len(plan.methods) - 0.4)
 
 
@@ -116,8 +160,24 @@ def plot_uncertainty(plan: Plan, results: pd.DataFrame, path: Path) -> Path:
     points (slope in the title); right, per method the box of those stds over the benchmarks.
 
     The points are :func:`~rllib_ff.benchmark.stats.uncertainty_points`, the lines
-    :func:`~rllib_ff.benchmark.stats.fit_slope` (so a test can recompute what is drawn).
+    :func:`~rllib_ff.benchmark.stats.fit_slope` (so a test can recompute what is drawn), drawn
+    where they are >= 0.
     """
+    _save_png(uncertainty_figure(plan, results), path)
+    return path
+
+
+def _nonnegative_line(ax: Any, lo: float, hi: float, slope: float, intercept: float, **style: Any) -> None:
+    """The line ``slope * x + intercept`` over ``[lo, hi]``, only where it is >= 0."""
+    xs = np.linspace(lo, hi, 200)
+    ys = slope * xs + intercept
+    keep = ys >= 0
+    if keep.any():
+        ax.plot(xs[keep], ys[keep], **style)
+
+
+def uncertainty_figure(plan: Plan, results: pd.DataFrame) -> Any:
+    """The figure of ``uncertainty.png``."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -134,13 +194,17 @@ def plot_uncertainty(plan: Plan, results: pd.DataFrame, path: Path) -> Path:
         if p.empty:
             continue
         slope, intercept = fit_slope(p["mean"], p["std"])
-        label = f"{m} (slope {slope:.3f})" if np.isfinite(slope) else f"{m} (no line: <2 distinct means)"
+        name = display_name(m)
+        label = f"{name} (slope {slope:.3f})" if np.isfinite(slope) else f"{name} (no line: <2 distinct means)"
         scatter.scatter(p["mean"], p["std"], color=colors[m], s=22, zorder=3, label=label)
         if np.isfinite(slope):
-            xs = np.array([p["mean"].min(), p["mean"].max()])
-            scatter.plot(xs, slope * xs + intercept, color=colors[m], linewidth=1.2)
+            _nonnegative_line(
+                scatter, p["mean"].min(), p["mean"].max(), slope, intercept, color=colors[m], linewidth=1.2
+            )
     if np.isfinite(slope_all):
-        scatter.plot(span, slope_all * span + intercept_all, color="black", linestyle="--", linewidth=1, label="all")
+        _nonnegative_line(
+            scatter, *span, slope_all, intercept_all, color="black", linestyle="--", linewidth=1, label="all"
+        )
     all_text = f"{slope_all:.3f}" if np.isfinite(slope_all) else "n/a"
     scatter.set_title(f"per (method, benchmark); least-squares slope over all points {all_text}")
     scatter.set_xlabel("mean team return over seeds")
@@ -153,5 +217,6 @@ def plot_uncertainty(plan: Plan, results: pd.DataFrame, path: Path) -> Path:
     box.set_title("per-benchmark std over seeds, by method")
     box.set_ylabel("std over seeds (ddof=0)")
     box.grid(alpha=0.3, axis="y")
-    _save_png(fig, path)
-    return path
+    for ax in (scatter, box):
+        ax.set_ylim(bottom=0)
+    return fig
