@@ -10,7 +10,7 @@ import mpev2
 import numpy as np
 import pytest
 from conftest import load_script
-from mpev2.render import PALETTE, write_animation
+from mpev2.render import LEGEND_HEIGHT, PALETTE, render_world, write_animation
 from PIL import Image
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
@@ -24,16 +24,25 @@ def colour_pixels(frame: np.ndarray, colour: np.ndarray) -> int:
 def test_frames_show_every_type_and_entering_entities(env_name):
     env = mpev2.parallel_env(env_name, "ood2", evaluation=True, render_mode="rgb_array")
     env.reset(seed=0)
-    first = env.render()
-    assert first.shape == (400, 400, 3) and first.dtype == np.uint8
-    for l in range(len(mpev2.ENTITY_TYPES[env_name])):
-        assert colour_pixels(first, PALETTE[l]) > 0, l
+    frame = env.render()
+    assert frame.shape == (400 + LEGEND_HEIGHT, 400, 3) and frame.dtype == np.uint8
+    first, key = frame[:400], frame[400:]  # the play view; the legend strip below it
+    types = mpev2.ENTITY_TYPES[env_name]
+    for l in range(len(types)):
+        assert colour_pixels(first, PALETTE[l]) > 0, l  # every type is on the field...
+        assert colour_pixels(key, PALETTE[l]) > 0, l  # ...and in the colour key
+    for l in range(len(types), len(PALETTE)):
+        assert colour_pixels(key, PALETTE[l]) == 0, "the key shows the env's types only"
     black_before = colour_pixels(first, np.zeros(3, np.uint8))
     while env.agents:
         env.step(dict.fromkeys(env.agents, 0))
     last = env.render()
-    # ood2 adds non-agent entities: they are drawn with a black ring.
-    assert colour_pixels(last, np.zeros(3, np.uint8)) > black_before
+    # ood2 adds non-agent entities: they are drawn with a black ring (the legend is never black).
+    assert colour_pixels(last[:400], np.zeros(3, np.uint8)) > black_before
+    assert colour_pixels(last[400:], np.zeros(3, np.uint8)) == 0
+    assert not np.array_equal(last[400:], key), "the step counter moved"
+    bare = render_world(env.sim.world, env.scenario, legend=False)
+    assert bare.shape == (400, 400, 3) and np.array_equal(bare, last[:400])
 
 
 def test_render_mode_none_returns_none():

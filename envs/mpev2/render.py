@@ -6,6 +6,13 @@ Frames are drawn with numpy only (no display, no pygame): a white canvas showing
 black ring around entities that entered mid-episode (thick for the first 10 steps after
 entering). A bar along the top shows the episode's progress ``t / t_max``.
 
+With ``legend=True`` (the default) a white strip of :data:`LEGEND_HEIGHT` pixels below the play
+view carries the env's name, the step counter ``t = <t> / <t_max>`` and a colour key (a swatch per
+entity type with its name), so a GIF read on its own says what it shows; the frame is then
+``(size + LEGEND_HEIGHT, size, 3)`` (448 x 400 by default: both multiples of 16, as video
+encoders want). Text is drawn with Pillow's default font in dark grey, never in a type colour or
+black, so the play view's colours and rings stay the only ones of their kind.
+
 :func:`write_animation` takes ``fps`` as an int ``>= 1``; a ``.gif`` at most :data:`MAX_GIF_FPS`:
 GIF frame delays are whole hundredths of a second (Pillow writes ``int(1000 / fps)`` ms truncated
 to them), so above 100 fps the delay would be 0, which viewers replace by a default of their own.
@@ -28,10 +35,14 @@ VIEW = 1.25  # visible half-width in units of B
 FRESH_STEPS = 10
 #: The fastest frame rate a GIF can hold: its frame delay is a whole number of hundredths of a second.
 MAX_GIF_FPS = 100
+#: Height in pixels of the legend strip under the play view (see the module docstring).
+LEGEND_HEIGHT = 48
+TEXT_COLOUR = (70, 70, 70)
 
 
-def render_world(world: World, scenario: Scenario, *, size: int = 400) -> np.ndarray:
-    """One ``(size, size, 3)`` uint8 frame of the current world state."""
+def render_world(world: World, scenario: Scenario, *, size: int = 400, legend: bool = True) -> np.ndarray:
+    """One uint8 frame of the current world state: ``(size, size, 3)``, plus the legend strip below
+    (``LEGEND_HEIGHT`` more rows) when ``legend``."""
     img = np.full((size, size, 3), 255, dtype=np.uint8)
     half = VIEW * scenario.bound
     scale = size / (2 * half)
@@ -59,7 +70,24 @@ def render_world(world: World, scenario: Scenario, *, size: int = 400) -> np.nda
             tile[(d2 > (r + 0.5) ** 2) & (d2 <= (r + 0.5 + ring) ** 2)] = 0
     progress = int(size * min(world.t / scenario.t_max, 1.0))
     img[:4, :progress] = [90, 90, 90]
-    return img
+    return np.concatenate([img, _legend(world, scenario, width=size)]) if legend else img
+
+
+def _legend(world: World, scenario: Scenario, *, width: int) -> np.ndarray:
+    """The ``(LEGEND_HEIGHT, width, 3)`` strip: env name and step counter, then a colour key."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    strip = Image.new("RGB", (width, LEGEND_HEIGHT), (255, 255, 255))
+    draw = ImageDraw.Draw(strip)
+    font = ImageFont.load_default()
+    draw.text((6, 4), f"{scenario.name}   t = {world.t} / {scenario.t_max}", fill=TEXT_COLOUR, font=font)
+    x = 6
+    for index, name in enumerate(world.type_names):
+        colour = tuple(int(c) for c in PALETTE[index % len(PALETTE)])
+        draw.rectangle((x, 28, x + 11, 39), fill=colour)
+        draw.text((x + 16, 27), name, fill=TEXT_COLOUR, font=font)
+        x += 16 + int(draw.textlength(name, font=font)) + 14
+    return np.asarray(strip, dtype=np.uint8).copy()
 
 
 def write_animation(frames: Sequence[np.ndarray], path: str | os.PathLike, *, fps: int = 10) -> Path:
