@@ -261,7 +261,13 @@ def test_shipped_plans() -> None:
     assert (absent.budgets, absent.evaluation) == (ref.budgets, ref.evaluation) and set(absent.seeds) <= set(ref.seeds)
     for plan in (ref, absent):
         plan.check_configs()
-    shipped = ("small", "paper", "evidence", "reference_tag", "reference_tag_absent")
+    table = bm.load_plan(PLANS / "table.yaml")  # the paper's Table 1, MLP backbone (results/table/)
+    assert set(table.envs) == set(mpev2.ENVS) and table.methods == ("qmix_mlp", "ff_mlp")
+    assert table.seeds == (0, 1, 2) and dict(table.overrides) == {}, "the defaults, nothing tuned for one method"
+    assert all(table.budget(env).total_env_steps == 1_000_000 for env in table.envs)
+    assert table.evaluation == evidence.evaluation
+    table.check_configs()
+    shipped = ("small", "paper", "evidence", "reference_tag", "reference_tag_absent", "table")
     assert sorted(PLANS.glob("*.yaml")) == sorted(PLANS / f"{n}.yaml" for n in shipped)
     for path in sorted(PLANS.glob("*.yaml")):
         lines = path.read_text().splitlines()
