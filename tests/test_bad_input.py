@@ -131,6 +131,7 @@ def _report_plan_and_run(tmp_path: Path):
     out.mkdir(parents=True)
     done = {"episodes": 2, "seed": 50000, "returns": {d: [-1.0, -2.0] for d in bm.EVAL_DOMAINS}}
     (out / bm.FINAL_EVAL).write_text(json.dumps(done))
+    (out / bm.RUN_SPEC).write_text(json.dumps(plan.run_spec("spread", "qmix_mlp", 0)))  # as a real run's
     fields = csv_fields(tuple(bm.EVAL_DOMAINS))
     pd.DataFrame([dict.fromkeys(fields, 0.0), dict.fromkeys(fields, 400.0)]).to_csv(out / EVAL_CSV, index=False)
     return plan, out / bm.FINAL_EVAL, out / EVAL_CSV
