@@ -248,6 +248,7 @@ def test_flex_imagined_mixing_attends_each_group(dims) -> None:
     rows = torch.randn(1, 1, r, d, generator=g)
     mask = torch.zeros(1, 1, r, dtype=torch.bool)
     mask[..., : n + 3] = True
+
     def weights(row: int) -> tuple[torch.Tensor, torch.Tensor]:
         changed = rows.clone()
         changed[..., row, :] += 2.0
