@@ -13,7 +13,8 @@ import itertools
 import os
 import re
 import sys
-from collections.abc import Collection
+from collections.abc import Collection, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -159,3 +160,20 @@ def batch_dims(info: Any) -> dict[str, Any]:
         "A": info.n_actions,
         "entity_type": entity_type,
     }
+
+
+@contextmanager
+def two_node_cluster(num_cpus: int = 2) -> Iterator[tuple[Any, set[str]]]:
+    """A local two-node Ray cluster (head + one added node, ``num_cpus`` logical CPUs each; not
+    connected in this process): yields it and its two node ids, shuts it down after."""
+    from ray.cluster_utils import Cluster
+
+    cluster = Cluster(initialize_head=True, connect=False, head_node_args={"num_cpus": num_cpus})
+    try:
+        cluster.add_node(num_cpus=num_cpus)
+        cluster.wait_for_nodes()
+        node_ids = {n.node_id for n in cluster.list_all_nodes()}
+        assert len(node_ids) == 2
+        yield cluster, node_ids
+    finally:
+        cluster.shutdown()

@@ -643,28 +643,19 @@ def test_two_node_cluster_runs_trials_at_once(tiny_benchmark: tuple[Path, Path],
     import subprocess
     import sys
 
-    from ray.cluster_utils import Cluster
-
     plan_path, sequential = tiny_benchmark
     plan = bm.load_plan(plan_path)
     out, storage = tmp_path / "out", tmp_path / "storage"
     done_in_out, done_in_storage = ("spread", "qmix_mlp", 0), ("tag", "ff_mlp", 0)
     for root, r in ((out, done_in_out), (storage, done_in_storage)):
         shutil.copytree(bm.run_dir(sequential / "tiny", *r), bm.run_dir(root / "tiny", *r))
-    cluster = Cluster(initialize_head=True, connect=False, head_node_args={"num_cpus": 2})
-    try:
-        cluster.add_node(num_cpus=2)
-        cluster.wait_for_nodes()
-        node_ids = {n.node_id for n in cluster.list_all_nodes()}
-        assert len(node_ids) == 2
+    with conftest.two_node_cluster() as (cluster, node_ids):
         env = {**os.environ, "RAY_ADDRESS": cluster.address, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
         cmd = [sys.executable, str(conftest.SCRIPTS / "benchmark.py"), str(plan_path), "--out", str(out)]
         done = subprocess.run(
             [*cmd, "--storage", str(storage)], env=env, capture_output=True, text=True, timeout=600, check=False
         )
         assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    finally:
-        cluster.shutdown()
     bench, stored = out / "tiny", storage / "tiny"
     assert "2 of 4 runs to train" in done.stderr
     trained = [bm.run_name(*r) for r in plan.runs() if r not in (done_in_out, done_in_storage)]

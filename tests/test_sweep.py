@@ -21,6 +21,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from conftest import two_node_cluster
 
 from rllib_ff.sweep import ENV_STEPS, NODE_ID, SMOKE_FIXED
 
@@ -145,14 +146,7 @@ def test_sweep_killed_and_resumed_keeps_finished_trials(tmp_path: Path) -> None:
 
 @pytest.mark.long
 def test_two_node_cluster_places_trials_on_both_nodes(tmp_path: Path) -> None:
-    from ray.cluster_utils import Cluster
-
-    cluster = Cluster(initialize_head=True, connect=False, head_node_args={"num_cpus": 2})
-    try:
-        cluster.add_node(num_cpus=2)
-        cluster.wait_for_nodes()
-        node_ids = {n.node_id for n in cluster.list_all_nodes()}
-        assert len(node_ids) == 2
+    with two_node_cluster() as (cluster, node_ids):
         config = write_config(tmp_path / "sweep.yaml", [3e-4, 5e-4])
         storage = tmp_path / "storage"
         out = subprocess.run(
@@ -167,8 +161,6 @@ def test_two_node_cluster_places_trials_on_both_nodes(tmp_path: Path) -> None:
         assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
         placed = {rows[-1][NODE_ID] for rows in trials(storage / "cluster").values()}
         assert placed == node_ids
-    finally:
-        cluster.shutdown()
 
 
 @pytest.mark.parametrize(("change", "field"), [({"num_samples": 0}, "num_samples"), ({"metric": "reward"}, "metric")])
