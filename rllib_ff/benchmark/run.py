@@ -40,11 +40,14 @@ def check_run_spec(plan: Plan, env: str, method: str, seed: int, out: Path) -> N
 
 
 def final_eval(plan: Plan, out: Path) -> dict[str, Any] | None:
-    """The run's ``final_eval.json`` if it holds the plan's final evaluation (episodes and seed), else None."""
+    """The run's ``final_eval.json`` if it holds the plan's final evaluation (episodes and seed), else None;
+    a damaged one is a ``ValueError`` naming the file (:func:`~rllib_ff.benchmark.report.read_final_eval`)."""
+    from rllib_ff.benchmark.report import read_final_eval
+
     path = out / FINAL_EVAL
     if not path.exists():
         return None
-    done = json.loads(path.read_text())
+    done = read_final_eval(path)
     ev = plan.evaluation
     return done if done.get("episodes") == ev.episodes and done.get("seed") == ev.seed else None
 
