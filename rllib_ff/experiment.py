@@ -44,6 +44,11 @@ domain of ``run(..., eval_domains=...)`` (default ``("in_domain",)``)
 ``eval_<domain>_team_return_mean`` / ``_std``: the same greedy evaluation (same module, episodes
 and reset seeds) in that MPEv2 domain, so OOD reward curves come out of one training run. The
 in-domain column reuses the in-domain evaluation when the config trains in-domain.
+
+The rows ``run`` returns (and hands to ``on_evaluation``) also carry :data:`ROW_ONLY_FIELDS`, not
+written to ``eval.csv``: ``num_gradient_updates`` (lifetime gradient updates at that evaluation) and
+``td_loss`` (the last update's TD loss, NaN before the first), so a caller such as a sweep trial can
+tell a run that learned from one that only sampled even where their greedy returns coincide.
 """
 
 from __future__ import annotations
@@ -85,6 +90,7 @@ from rllib_ff.metrics import (
     EVAL_RETURN,
     EVAL_RETURN_STD,
     ITERATION,
+    NUM_GRADIENT_UPDATES,  # also a RUN_STATE field (0 at the end: ZeroUpdatesWarning)
     TRAIN_RETURN,
     WALL_S,
     eval_return,
@@ -112,8 +118,9 @@ EVAL_CSV = "eval.csv"
 #: The run's progress record inside each checkpoint (see the module docstring).
 RUN_STATE = "run_state.json"
 CSV_FIELDS = (ENV_STEPS, ITERATION, WALL_S, EVAL_RETURN, EVAL_RETURN_STD, TRAIN_RETURN, EPSILON_COL)
-#: :data:`RUN_STATE` field: gradient updates so far (0 at the end: :class:`ZeroUpdatesWarning`).
-NUM_GRADIENT_UPDATES = "num_gradient_updates"
+#: Keys of every evaluation row that ``eval.csv`` leaves out (see the module docstring): the row's
+#: lifetime gradient updates and the last update's TD loss.
+ROW_ONLY_FIELDS = (NUM_GRADIENT_UPDATES, TD_LOSS)
 #: FlickerFusion settings that define a method (``METHODS``): an override may not contradict them.
 METHOD_FF_KEYS = ("enabled", "mode")
 #: Training is always in-domain: ``run`` evaluates this domain unless told otherwise.
@@ -345,7 +352,7 @@ def lock_out_dir(out_dir: str | os.PathLike) -> Iterator[Path]:
 
 def _rows_to_csv(rows: list[dict[str, Any]], fields: Sequence[str] = CSV_FIELDS) -> str:
     buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(fields))
+    writer = csv.DictWriter(buf, fieldnames=list(fields), extrasaction="ignore")  # ROW_ONLY_FIELDS stay out
     writer.writeheader()
     writer.writerows(rows)
     return buf.getvalue()
@@ -499,6 +506,8 @@ def run(
                 EVAL_RETURN_STD: ev[TEAM_RETURN_STD],
                 TRAIN_RETURN: train_result.get(TEAM_RETURN_MEAN, float("nan")),
                 EPSILON_COL: train_result.get(EPSILON, float("nan")),
+                NUM_GRADIENT_UPDATES: updates,
+                TD_LOSS: float(_learner_results(train_result).get(TD_LOSS, float("nan"))),
             }
             for domain, res in per_domain.items():
                 mean_col, std_col = domain_columns(domain)
@@ -572,11 +581,16 @@ def run(
 PROGRESS_LEARNER_METRICS = (LOSS, TD_LOSS, REFIL_IM_LOSS, Q_TOT_MEAN, TARGET_MEAN)
 
 
+def _learner_results(result: Mapping[str, Any]) -> Mapping[str, Any]:
+    """An iteration's learner results over all modules (the last update's values; empty before the first)."""
+    return result.get(LEARNER_RESULTS, {}).get(ALL_MODULES, {})
+
+
 def _learner_summary(result: Mapping[str, Any]) -> str:
     """``"  loss 0.512  td_loss 0.512  q_tot_mean -0.210 ..."`` from an iteration's learner results
     (the last update's values), or ``""`` before the first update: a diverging value function
     shows here long before the evaluation returns fall."""
-    learner = result.get(LEARNER_RESULTS, {}).get(ALL_MODULES, {})
+    learner = _learner_results(result)
     return "".join(f"  {k} {float(learner[k]):.3f}" for k in PROGRESS_LEARNER_METRICS if k in learner)
 
 

@@ -39,6 +39,8 @@ EVAL_RETURN = "eval_team_return_mean"
 EVAL_RETURN_STD = "eval_team_return_std"
 TRAIN_RETURN = "train_team_return_mean"
 NODE_ID = "node_id"
+#: Lifetime gradient updates of a run (its run state; a run's evaluation rows and sweep reports).
+NUM_GRADIENT_UPDATES = "num_gradient_updates"
 
 
 def eval_return(domain: str) -> str:
@@ -58,6 +60,7 @@ __all__ = [
     "EVAL_RETURN_STD",
     "ITERATION",
     "NODE_ID",
+    "NUM_GRADIENT_UPDATES",
     "TRAIN_RETURN",
     "WALL_S",
     "eval_return",

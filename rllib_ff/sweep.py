@@ -46,13 +46,24 @@ from pathlib import Path
 from typing import Any
 
 from rllib_ff.configs import SweepConfig
-from rllib_ff.metrics import ENV_STEPS, EVAL_RETURN, NODE_ID, TRAIN_RETURN, eval_return
+from rllib_ff.metrics import ENV_STEPS, EVAL_RETURN, NODE_ID, NUM_GRADIENT_UPDATES, TRAIN_RETURN, eval_return
+from rllib_ff.qmix.constants import TD_LOSS
 
 #: Key of the trial's fixed context inside Tune's ``param_space``.
 SWEEP_CONTEXT = "sweep"
 #: Keys every report carries (besides ``eval_<domain>_team_return_mean``); EVAL_RETURN is the
-#: in-domain greedy return (= ``eval_in_domain_team_return_mean``).
-REPORT_KEYS = (ENV_STEPS, TRAIN_RETURN, EVAL_RETURN, NODE_ID)
+#: in-domain greedy return (= ``eval_in_domain_team_return_mean``); NUM_GRADIENT_UPDATES and TD_LOSS
+#: are the run's lifetime gradient updates and its last update's TD loss at that report.
+REPORT_KEYS = (ENV_STEPS, TRAIN_RETURN, EVAL_RETURN, NUM_GRADIENT_UPDATES, TD_LOSS, NODE_ID)
+#: The columns of :func:`format_summary` after the sampled parameters, each with its header: the
+#: learning signals beside the metric tell a trial that learned from one that did not, also where
+#: tiny (``--smoke``) trials' greedy returns coincide (two untrained or collapsed policies).
+SUMMARY_COLUMNS = {
+    ENV_STEPS: ENV_STEPS,
+    NUM_GRADIENT_UPDATES: "updates",
+    TD_LOSS: TD_LOSS,
+    TRAIN_RETURN: "train_return",
+}
 #: Status of a trial that stopped before its budget without an error (e.g. an interrupted sweep).
 UNFINISHED = "unfinished"
 
@@ -149,6 +160,8 @@ def trial_metrics(row: Mapping[str, Any], eval_domains: Sequence[str]) -> dict[s
     metrics = {
         ENV_STEPS: int(row[ENV_STEPS]),
         TRAIN_RETURN: float(row[TRAIN_RETURN]),
+        NUM_GRADIENT_UPDATES: int(row.get(NUM_GRADIENT_UPDATES, 0)),  # absent in rows saved before the field
+        TD_LOSS: float(row.get(TD_LOSS, float("nan"))),
         NODE_ID: ray.get_runtime_context().get_node_id(),  # where the trial ran (cluster tests)
     }
     metrics.update({eval_key(d): float(row[eval_key(d)]) for d in eval_domains})
@@ -328,7 +341,7 @@ def summarize(results: Any, cfg: SweepConfig) -> list[dict[str, Any]]:
         metrics = r.metrics or {}
         row = {
             **params,
-            ENV_STEPS: metrics.get(ENV_STEPS),
+            **{key: metrics.get(key) for key in SUMMARY_COLUMNS},
             cfg.metric: metrics.get(cfg.metric),
             "error": None if r.error is None else type(r.error).__name__,
             "path": r.path,
@@ -340,17 +353,27 @@ def summarize(results: Any, cfg: SweepConfig) -> list[dict[str, Any]]:
     return rows
 
 
+def _cell(value: Any, spec: str = ".4g") -> str:
+    """A summary cell: a number in ``spec`` (4 significant digits: a TD loss of 0.0012 stays
+    readable), a missing one as ``nan``."""
+    if value is None:
+        return "nan"
+    return format(value, spec) if isinstance(value, float) else str(value)
+
+
 def format_summary(rows: Sequence[Mapping[str, Any]], cfg: SweepConfig) -> list[str]:
     """The ranked trials as text lines: a header, then one line per trial (:func:`summarize`'s rows).
 
-    Each column is as wide as its longest entry (header or value) and columns are two spaces apart,
-    so long names (``rnn_hidden_dim``) never run into their neighbours.
+    Columns: the sampled parameters, :data:`SUMMARY_COLUMNS` (env steps, gradient updates, last TD
+    loss, train return), the metric and the status. Each column is as wide as its longest entry
+    (header or value) and columns are two spaces apart, so long names (``rnn_hidden_dim``) never run
+    into their neighbours.
     """
     keys = sorted(cfg.search_space)
-    header = [*keys, ENV_STEPS, "metric", "status"]
+    header = [*keys, *SUMMARY_COLUMNS.values(), "metric", "status"]
     table = [header]
     for r in rows:
-        metric = "nan" if r[cfg.metric] is None else f"{r[cfg.metric]:.2f}"
-        table.append([*(str(r[k]) for k in keys), str(r[ENV_STEPS]), metric, str(r["status"])])
+        signals = [_cell(r.get(key)) for key in SUMMARY_COLUMNS]
+        table.append([*(str(r[k]) for k in keys), *signals, _cell(r[cfg.metric], ".2f"), str(r["status"])])
     widths = [max(len(line[j]) for line in table) for j in range(len(header))]
     return ["  ".join(cell.rjust(w) for cell, w in zip(line, widths)).rstrip() for line in table]

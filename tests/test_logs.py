@@ -53,12 +53,15 @@ def test_known_harmless_warnings_are_dropped_by_logger_and_message(caplog: pytes
 
 def test_sweep_summary_columns_are_apart() -> None:
     cfg = load_sweep_config(ROOT / "tune_configs" / "spread" / "ff_mlp.yaml")  # search keys lr, rnn_hidden_dim
+    learned = {"env_steps": 800, "num_gradient_updates": 32, "td_loss": 0.00123456, "train_team_return_mean": -300.5}
     rows = [
-        {"lr": 0.0003, "rnn_hidden_dim": 128, "env_steps": 800, cfg.metric: -251.80808, "status": "ok"},
-        {"lr": 0.0005, "rnn_hidden_dim": 64, "env_steps": None, cfg.metric: None, "status": "unfinished"},
+        {"lr": 0.0003, "rnn_hidden_dim": 128, **learned, cfg.metric: -251.80808, "status": "ok"},
+        {"lr": 0.0005, "rnn_hidden_dim": 64, cfg.metric: None, "status": "unfinished"},  # no report yet
     ]
     header, first, second = format_summary(rows, cfg)
-    assert header.split() == ["lr", "rnn_hidden_dim", "env_steps", "metric", "status"]
-    assert first.split() == ["0.0003", "128", "800", "-251.81", "ok"]
-    assert second.split() == ["0.0005", "64", "None", "nan", "unfinished"]
+    assert header.split() == [
+        "lr", "rnn_hidden_dim", "env_steps", "updates", "td_loss", "train_return", "metric", "status"
+    ]  # fmt: skip
+    assert first.split() == ["0.0003", "128", "800", "32", "0.001235", "-300.5", "-251.81", "ok"]
+    assert second.split() == ["0.0005", "64", "nan", "nan", "nan", "nan", "nan", "unfinished"]
     assert "lrrnn" not in header

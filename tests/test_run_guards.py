@@ -2,7 +2,8 @@
 
 - A run that ends without a gradient update warns (``ZeroUpdatesWarning`` and its log line) with
   the episodes collected, ``train_batch_size`` and what to change, and records
-  ``num_gradient_updates`` in its run state; a run that updated does not warn.
+  ``num_gradient_updates`` in its run state; a run that updated does not warn, and each of its
+  evaluation rows carries the updates so far and the last TD loss (not written to ``eval.csv``).
 - A run folder locked by another process (a real second process holding ``lock_out_dir``) makes
   ``run`` and ``scripts/train.py`` fail at once, naming the folder and the holder's pid; the lock
   is re-entrant within a process and free again once the holder ends.
@@ -22,19 +23,29 @@ from typing import Any
 
 import pytest
 from conftest import load_script
+from ray.rllib.utils.metrics import ALL_MODULES, LEARNER_RESULTS
 
 from rllib_ff.experiment import (
     CHECKPOINT_DIR,
     NUM_GRADIENT_UPDATES,
+    ROW_ONLY_FIELDS,
     RUN_STATE,
     OutDirLocked,
     ZeroUpdatesWarning,
     build_config,
+    csv_fields,
     lock_out_dir,
     old_checkpoint_path,
     run,
 )
-from rllib_ff.qmix.constants import NUM_GRADIENT_UPDATES_LIFETIME, REPLAY_EPISODES, TEAM_RETURN_MEAN, TEAM_RETURN_STD
+from rllib_ff.metrics import ENV_STEPS
+from rllib_ff.qmix.constants import (
+    NUM_GRADIENT_UPDATES_LIFETIME,
+    REPLAY_EPISODES,
+    TD_LOSS,
+    TEAM_RETURN_MEAN,
+    TEAM_RETURN_STD,
+)
 
 
 class ScriptedAlgo:
@@ -57,6 +68,7 @@ class ScriptedAlgo:
         if self.episodes >= self.batch:
             self.updates += self.k
             result[NUM_GRADIENT_UPDATES_LIFETIME] = self.updates
+            result[LEARNER_RESULTS] = {ALL_MODULES: {TD_LOSS: 1.0 / self.updates}}
         return result
 
     def evaluate(self, **kwargs: Any) -> dict[str, Any]:
@@ -99,7 +111,7 @@ def test_a_run_that_updates_does_not_warn(tmp_path: Path) -> None:
     config = build_config("spread", "qmix_mlp", overrides={"train_batch_size": 2})
     with warnings.catch_warnings():
         warnings.simplefilter("error", ZeroUpdatesWarning)
-        run(
+        _, rows = run(
             config,
             algo=ScriptedAlgo(batch=2),
             total_env_steps=400,
@@ -108,6 +120,15 @@ def test_a_run_that_updates_does_not_warn(tmp_path: Path) -> None:
             log=lambda s: None,
         )
     assert json.loads((tmp_path / CHECKPOINT_DIR / RUN_STATE).read_text())[NUM_GRADIENT_UPDATES] == 16
+    # Each row says how far learning went (a sweep's summary shows it); eval.csv keeps its columns.
+    assert [(r[ENV_STEPS], r[NUM_GRADIENT_UPDATES], r[TD_LOSS]) for r in rows] == [
+        (0, 0, pytest.approx(float("nan"), nan_ok=True)),
+        (200, 8, 1 / 8),
+        (400, 16, 1 / 16),
+    ]
+    assert set(ROW_ONLY_FIELDS) == {NUM_GRADIENT_UPDATES, TD_LOSS}
+    header = (tmp_path / "eval.csv").read_text().splitlines()[0].split(",")
+    assert header == list(csv_fields()) and not set(ROW_ONLY_FIELDS) & set(header)
 
 
 HOLDER = """
