@@ -309,6 +309,29 @@ def fake_runs(bench: Path, plan: bm.Plan, rng: np.random.Generator, skip: tuple 
         pd.DataFrame(rows).to_csv(out / EVAL_CSV, index=False)
 
 
+def test_collected_runs_leave_their_lock_behind(tmp_path: Path) -> None:
+    """Run folders collected from ``--storage`` into ``--out`` are finished records: their ``run.lock``
+    (the trainer's pid and host) is not copied, everything else is."""
+    from rllib_ff.benchmark.trials import collect_runs
+    from rllib_ff.experiment import CHECKPOINT_DIR, LOCK_FILE
+
+    plan = bm.load_plan(write_plan(tmp_path, GOOD_PLAN))
+    storage, bench = tmp_path / "storage" / plan.name, tmp_path / "out" / plan.name
+    fake_runs(storage, plan, np.random.default_rng(0))
+    for r in plan.runs():
+        src = bm.run_dir(storage, *r)
+        (src / CHECKPOINT_DIR).mkdir()
+        state = {"rows": [], "env_steps": 800, "next_test": 1200, "finished": True}
+        (src / CHECKPOINT_DIR / RUN_STATE).write_text(json.dumps(state))
+        (src / LOCK_FILE).write_text("pid 1 host elsewhere\n")
+    assert collect_runs(plan, storage, bench, log=lambda s: None) == len(plan.runs())
+    for r in plan.runs():
+        src, dst = bm.run_dir(storage, *r), bm.run_dir(bench, *r)
+        assert not (dst / LOCK_FILE).exists(), r
+        copied = {p.relative_to(dst) for p in dst.rglob("*")}
+        assert copied == {p.relative_to(src) for p in src.rglob("*")} - {Path(LOCK_FILE)}, r
+
+
 def test_write_reports_from_fake_runs(tmp_path: Path) -> None:
     plan = bm.load_plan(write_plan(tmp_path, {**GOOD_PLAN, "envs": ["spread", "tag"]}))
     bench = tmp_path / "out" / plan.name
@@ -371,9 +394,9 @@ def test_only_report_refuses_data_of_another_plan(
 
 
 def test_figures_name_methods_label_the_band_and_keep_std_nonnegative(tmp_path: Path) -> None:
-    """Read from the matplotlib objects: display names in legends and ticks, the band's seeds in the
-    y label, a symlog axis where early values dwarf the final ones, no uncertainty line below 0, and
-    titles that say each thing once."""
+    """Read from the matplotlib objects: display names in legends and ticks, the band (the range over
+    seeds, never beyond a seed's value) and its seeds in the y label, a symlog axis where early values
+    dwarf the final ones, no uncertainty line below 0, and titles that say each thing once."""
     plan = bm.load_plan(write_plan(tmp_path, {**GOOD_PLAN, "envs": ["spread", "tag"], "seeds": [0, 1, 2]}))
     bench = tmp_path / "out" / plan.name
     fake_runs(bench, plan, np.random.default_rng(5))
@@ -385,7 +408,18 @@ def test_figures_name_methods_label_the_band_and_keep_std_nonnegative(tmp_path: 
     fig = bm_plots.curves_figure(plan, curves)
     axes = fig.axes
     assert [t.get_text() for t in fig.legends[0].get_texts()] == ["QMIX-MLP", "FF-MLP"]
-    assert all("±1 std" in ax.get_ylabel() and "over 3 seeds" in ax.get_ylabel() for ax in axes)
+    assert all("band: range" in ax.get_ylabel() and "over 3 seeds" in ax.get_ylabel() for ax in axes)
+    for ax in axes:  # each band's edges are the lowest and the highest seed's values
+        env, domain = ax.get_title().split()
+        panel = curves[(curves["env"] == env) & (curves["domain"] == domain.lower())]
+        assert len(ax.collections) == len(plan.methods) and not panel.empty
+        for band, method in zip(ax.collections, plan.methods):  # drawn in the plan's order
+            method_curves = panel[panel["method"] == method]
+            band_y = band.get_paths()[0].vertices[:, 1]
+            by_point = method_curves.groupby("point")["team_return_mean"]
+            assert band_y.min() == pytest.approx(by_point.min().min())
+            assert band_y.max() == pytest.approx(by_point.max().max())
+            assert {round(v, 6) for v in band_y} <= {round(v, 6) for v in method_curves["team_return_mean"]}
     scales = {ax.get_title(): ax.get_yscale() for ax in axes}
     assert scales == {"spread OOD1": "linear", "spread OOD2": "linear", "tag OOD1": "symlog", "tag OOD2": "symlog"}
     fig = bm_plots.uncertainty_figure(plan, results)

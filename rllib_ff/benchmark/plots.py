@@ -2,7 +2,9 @@
 
 Methods appear by their display names (:func:`rllib_ff.configs.display_name`: ``QMIX-MLP``,
 ``FF-MLP``, ...). ``curves.png``: per benchmark the mean over seeds of the periodic greedy
-evaluations, the band ±1 std over seeds (the axis label says over how many); a panel whose values
+evaluations, the band the range over seeds (lowest to highest seed at each point; the axis label
+says over how many): with 2-5 seeds a ±1 std band of a skewed spread reaches values no seed had
+(QMIX-MLP on Tag: above 0, which no run scores), a range never does; a panel whose values
 dwarf its final means (Tag: -20000 early, a few hundred at the end) gets a symlog
 y axis (linear near 0, logarithmic beyond), so the final gap stays visible. ``uncertainty.png``:
 the least-squares lines are drawn only where they are >= 0 (a std is never negative).
@@ -90,15 +92,16 @@ def curves_figure(plan: Plan, curves: pd.DataFrame) -> Any:
             if s.empty:
                 continue
             s = s.sort_values("point")
-            x, y, sd = s["env_steps"].to_numpy(), s["mean"].to_numpy(), s["std"].to_numpy()
+            x, y = s["env_steps"].to_numpy(), s["mean"].to_numpy()
+            lo, hi = s["min"].to_numpy(), s["max"].to_numpy()
             ax.plot(x, y, color=colors[m], label=display_name(m), marker="o", markersize=3)
-            ax.fill_between(x, y - sd, y + sd, color=colors[m], alpha=0.2, linewidth=0)
+            ax.fill_between(x, lo, hi, color=colors[m], alpha=0.2, linewidth=0)
             seeds.append(int(s["n_seeds"].max()))
-            values += [y - sd, y + sd]
+            values += [lo, hi]
             finals.append(y[-1])
         ax.set_title(benchmark_label(env, domain))
         ax.set_xlabel("env steps")
-        ax.set_ylabel(f"team return (mean, band ±1 std\nover {_seeds_text(seeds)})")
+        ax.set_ylabel(f"team return (mean, band: range\nover {_seeds_text(seeds)})")
         if values and (linthresh := symlog_threshold(np.concatenate(values), np.array(finals))):
             ax.set_yscale("symlog", linthresh=linthresh)
             ax.set_ylabel(ax.get_ylabel() + f"; symlog, linear within ±{linthresh:g}")

@@ -125,13 +125,16 @@ def difference_summary(
 
 
 def curve_summary(curves: pd.DataFrame) -> pd.DataFrame:
-    """Per env, domain, method and evaluation point: mean env steps, mean and std (ddof=0) over seeds."""
+    """Per env, domain, method and evaluation point: mean env steps, and over seeds the mean, std
+    (ddof=0), ``min`` and ``max`` of the seeds' greedy returns."""
     g = curves.groupby(["env", "domain", "method", "point"], sort=False)
     return pd.DataFrame(
         {
             "env_steps": g["env_steps"].mean(),
             "mean": g["team_return_mean"].mean(),
             "std": g["team_return_mean"].std(ddof=0),
+            "min": g["team_return_mean"].min(),
+            "max": g["team_return_mean"].max(),
             "n_seeds": g.size(),
         }
     ).reset_index()

@@ -189,8 +189,11 @@ def _same_run(a: Path, b: Path) -> bool:
 
 
 def collect_runs(plan: Plan, storage_bench: Path, bench_dir: Path, *, log: Callable[[str], None]) -> int:
-    """Copy every run done in ``storage_bench`` into ``bench_dir`` (see the module docstring); how many."""
-    from rllib_ff.experiment import swap_in_dir
+    """Copy every run done in ``storage_bench`` into ``bench_dir`` (see the module docstring); how many.
+
+    The run's lock file (``rllib_ff.experiment.LOCK_FILE``, the pid and host of whoever trained it)
+    stays behind: it guards a folder being written, and a collected run is a finished record."""
+    from rllib_ff.experiment import LOCK_FILE, swap_in_dir
 
     if storage_bench.resolve() == bench_dir.resolve():
         return 0
@@ -202,7 +205,7 @@ def collect_runs(plan: Plan, storage_bench: Path, bench_dir: Path, *, log: Calla
         dst.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(dir=dst.parent, prefix=f".{dst.name}."))
         try:
-            shutil.copytree(src, tmp, dirs_exist_ok=True)
+            shutil.copytree(src, tmp, dirs_exist_ok=True, ignore=shutil.ignore_patterns(LOCK_FILE))
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
