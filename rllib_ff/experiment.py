@@ -519,6 +519,7 @@ def run(
             if others:
                 line += "  " + "  ".join(f"{d}={per_domain[d][TEAM_RETURN_MEAN]:.2f}" for d in others)
             if steps:
+                line += f"  updates={updates} td_loss={row[TD_LOSS]:.4g}"  # did it learn, not only sample
                 line += "  (" + progress(time.time() - start) + ")"
             log(line)
 

@@ -111,13 +111,14 @@ def test_a_run_that_updates_does_not_warn(tmp_path: Path) -> None:
     config = build_config("spread", "qmix_mlp", overrides={"train_batch_size": 2})
     with warnings.catch_warnings():
         warnings.simplefilter("error", ZeroUpdatesWarning)
+        lines: list[str] = []
         _, rows = run(
             config,
             algo=ScriptedAlgo(batch=2),
             total_env_steps=400,
             test_interval=200,
             out_dir=tmp_path,
-            log=lambda s: None,
+            log=lines.append,
         )
     assert json.loads((tmp_path / CHECKPOINT_DIR / RUN_STATE).read_text())[NUM_GRADIENT_UPDATES] == 16
     # Each row says how far learning went (a sweep's summary shows it); eval.csv keeps its columns.
@@ -127,6 +128,8 @@ def test_a_run_that_updates_does_not_warn(tmp_path: Path) -> None:
         (400, 16, 1 / 16),
     ]
     assert set(ROW_ONLY_FIELDS) == {NUM_GRADIENT_UPDATES, TD_LOSS}
+    evals = [line for line in lines if line.startswith("[eval]")]
+    assert "updates=8 td_loss=0.125" in evals[1] and "updates=16 td_loss=0.0625" in evals[2], evals
     header = (tmp_path / "eval.csv").read_text().splitlines()[0].split(",")
     assert header == list(csv_fields()) and not set(ROW_ONLY_FIELDS) & set(header)
 
