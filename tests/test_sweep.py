@@ -3,7 +3,8 @@
 - A sweep whose driver is SIGKILLed mid-run (once Tune's saved state holds a finished trial and a
   running one with a checkpoint) and then resumed with ``--resume`` finishes with every trial
   terminated; the finished trial is kept as it was (its checkpoints untouched), the interrupted
-  one continues from its checkpoint, and every trial reports each interval exactly once.
+  one continues from its checkpoint, and every trial reports each interval exactly once, each
+  report with its gradient updates so far (growing) and a finite TD loss.
 - On a two-node local ``ray.cluster_utils.Cluster`` (``RAY_ADDRESS``), two concurrent trials run
   on both nodes.
 - A bad config is refused with a message naming the file and the field.
@@ -12,6 +13,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -23,7 +25,8 @@ import pytest
 import yaml
 from conftest import two_node_cluster
 
-from rllib_ff.sweep import ENV_STEPS, NODE_ID, SMOKE_FIXED
+from rllib_ff.qmix.constants import TD_LOSS
+from rllib_ff.sweep import ENV_STEPS, NODE_ID, NUM_GRADIENT_UPDATES, SMOKE_FIXED
 
 ROOT = Path(__file__).resolve().parents[1]
 BUDGET = {"total_env_steps": 800, "test_interval": 400, "test_episodes": 2}
@@ -135,6 +138,11 @@ def test_sweep_killed_and_resumed_keeps_finished_trials(tmp_path: Path) -> None:
         # Every interval reported exactly once: the interrupted trial continued from its checkpoint
         # (from scratch, it would report the first intervals again) and nothing ran twice.
         assert steps == sorted(set(steps)), f"{t} repeated work: {steps}"
+        # Each report says the trial learned (gradient updates growing, a finite TD loss), also
+        # after the resume: the run state carries the count across it.
+        updates = [r[NUM_GRADIENT_UPDATES] for r in rows]
+        assert updates[0] > 0 and updates == sorted(updates) and len(set(updates)) == len(updates), (t, updates)
+        assert all(math.isfinite(r[TD_LOSS]) for r in rows), (t, [r[TD_LOSS] for r in rows])
     for t, ckpts in finished_checkpoints.items():
         assert checkpoints(dirs[t]) == ckpts, f"finished trial {t} was run again"
     summary = json.loads((experiment / "summary.json").read_text())
