@@ -1,7 +1,8 @@
 """The env <-> algorithm observation contract, checked once per config.
 
 Any RLlib ``MultiAgentEnv`` can be trained by ``rllib_ff`` if every agent's observation space
-is a ``gymnasium.spaces.Dict`` with (see ``mpev2.core`` for MPEv2's layout):
+is a ``gymnasium.spaces.Dict`` with these keys (:class:`Keys`; MPEv2's envs produce exactly them, tested,
+and know nothing of ``rllib_ff``):
 
 - ``entities`` ``Box (E, F)``: one row per entity slot, rows grouped by entity type in fixed
   blocks, present entities packed first within a block, the agent's own row first;
@@ -9,7 +10,7 @@ is a ``gymnasium.spaces.Dict`` with (see ``mpev2.core`` for MPEv2's layout):
 - ``entity_mask`` ``Box (E,)``: 1 where the row holds a present entity;
 - ``last_action`` ``Box (A,)``: one-hot previous action, ``A`` = the ``Discrete(A)`` actions;
 - ``entity_last_action`` ``Box (E,)`` int: per row of ``entities``, the previous action index of
-  the agent in that row, -1 for rows of other types, padding, and an agent at its first step
+  the agent in that row, -1 (:data:`NO_LAST_ACTION`) for rows of other types, padding, and an agent at its first step
   (the attention backbone appends it one-hot to the row; the MLP never reads it);
 - ``state`` ``Box (E, F)`` and ``state_mask`` ``Box (E,)``: global state for the mixer; its agent
   block holds the agents that observe the step, in agent-slot order (``possible_agents``), then
@@ -42,7 +43,12 @@ Optional env attributes (a mapping by type name or a sequence per type index whe
 - ``fresh_observations``: true if every step returns new observation arrays that the env never
   changes afterwards; ``rllib_ff``'s env runner then skips the vector env's deep copy of them.
 
-:func:`make_env` builds an env from a registered id or a class, as an env runner would.
+:func:`make_env` builds an env from a registered id or a class, as an env runner would; an env
+family whose ids Ray forgets at ``ray.shutdown()`` registers itself again through
+:func:`register_env_family` (``import rllib_ff`` does so for MPEv2's ``"mpev2/<env>"``).
+
+This module, like the algorithm packages built on it (``rllib_ff.qmix``, ``.modules``,
+``.connectors``, ``.flicker_fusion``), imports nothing of MPEv2.
 """
 
 from __future__ import annotations
@@ -53,13 +59,30 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from mpev2 import Keys
-from mpev2.core import NO_LAST_ACTION
-from mpev2.pettingzoo_env import TEAM_RETURN
-from mpev2.rllib_env import ENV_ID
 
-#: Registered ids of MPEv2 envs start with it (``"mpev2/<env>"``).
-MPEV2_PREFIX = ENV_ID.format("")
+
+class Keys:
+    """Observation keys of the entity-observation contract (use these, not string literals)."""
+
+    ENTITIES = "entities"
+    ENTITY_TYPE = "entity_type"
+    ENTITY_MASK = "entity_mask"
+    LAST_ACTION = "last_action"
+    ENTITY_LAST_ACTION = "entity_last_action"
+    STATE = "state"
+    STATE_MASK = "state_mask"
+    STATE_LAST_ACTION = "state_last_action"
+    ALL = (ENTITIES, ENTITY_TYPE, ENTITY_MASK, LAST_ACTION, ENTITY_LAST_ACTION, STATE, STATE_MASK, STATE_LAST_ACTION)
+
+
+#: ``entity_last_action`` / ``state_last_action`` of a row without one (not an agent, padding, or
+#: an agent at its first step).
+NO_LAST_ACTION = -1
+#: The info key of the episode's team return so far (every agent's info carries it).
+TEAM_RETURN = "team_return"
+
+#: Env id prefix -> the function that registers that family's ids again (:func:`register_env_family`).
+_ENV_FAMILIES: dict[str, Any] = {}
 
 _REQUIRED_RANK = {
     Keys.ENTITIES: 2,
@@ -222,6 +245,12 @@ def evaluation_env_config(
     return {**config, **info.evaluation_env_config}
 
 
+def register_env_family(prefix: str, register: Any) -> None:
+    """Let :func:`make_env` call ``register()`` when an id starting with ``prefix`` is not (or no
+    longer: Ray's registry forgets ids at ``ray.shutdown()``) registered."""
+    _ENV_FAMILIES[prefix] = register
+
+
 def make_env(env: Any, env_config: Mapping | None, *, where: str = "env") -> Any:
     """Instantiate ``env`` (a registered id or a class) the way an env runner would; errors name
     the config field ``where``."""
@@ -229,11 +258,10 @@ def make_env(env: Any, env_config: Mapping | None, *, where: str = "env") -> Any
     from ray.tune.registry import ENV_CREATOR, _global_registry
 
     ctx = EnvContext(dict(env_config or {}), worker_index=0)
-    if isinstance(env, str) and env.startswith(MPEV2_PREFIX) and not _global_registry.contains(ENV_CREATOR, env):
-        # Ray's registry forgets ids at ray.shutdown(); MPEv2's are cheap to register again.
-        from mpev2 import register_rllib_envs
-
-        register_rllib_envs()
+    if isinstance(env, str) and not _global_registry.contains(ENV_CREATOR, env):
+        for prefix, register in _ENV_FAMILIES.items():
+            if env.startswith(prefix):
+                register()
     if isinstance(env, str):
         if not _global_registry.contains(ENV_CREATOR, env):
             raise ValueError(
@@ -281,7 +309,6 @@ def check_n_train(n_train: Sequence[int], type_caps: Sequence[int], *, where: st
 
 
 __all__ = [
-    "MPEV2_PREFIX",
     "NO_LAST_ACTION",
     "TEAM_RETURN",
     "EnvInfo",
@@ -293,6 +320,7 @@ __all__ = [
     "inspect_env",
     "make_env",
     "per_type",
+    "register_env_family",
     "resolve_n_train",
     "unwrap_env",
 ]

@@ -33,12 +33,12 @@ from typing import Any
 
 import mpev2
 import numpy as np
-from mpev2.rllib_env import EVALUATION_ENV_CONFIG
+from mpev2.rllib_env import ENV_ID, EVALUATION_ENV_CONFIG
 from ray.rllib.algorithms.algorithm import Algorithm
 from ray.rllib.core.rl_module.rl_module import RLModule
 
 from rllib_ff.checkpoints import TrainedAgent, agent_module_path, load_agent_module, load_trained_agent
-from rllib_ff.contract import MPEV2_PREFIX, inspect_env
+from rllib_ff.contract import inspect_env
 from rllib_ff.flicker_fusion import FlickerFusionSpec
 from rllib_ff.qmix.constants import AGENT_MODULE
 from rllib_ff.rollout import ObsTransform, RecurrentModulePolicy, UniformRandomPolicy, evaluation_seed, run_episodes
@@ -130,8 +130,9 @@ def evaluation_env_config(checkpoint: Team, env: str, domain: str) -> dict[str, 
     mpev2.domains.check_env(env)
     agent = _agent(checkpoint)
     config: dict[str, Any] = {"env": env, "domain": domain, **EVALUATION_ENV_CONFIG}
-    if isinstance(agent.env, str) and agent.env.startswith(MPEV2_PREFIX):
-        trained_name = agent.env[len(MPEV2_PREFIX) :]
+    prefix = ENV_ID.format("")  # MPEv2's registered ids: "mpev2/<env>"
+    if isinstance(agent.env, str) and agent.env.startswith(prefix):
+        trained_name = agent.env[len(prefix) :]
     elif agent.env is mpev2.MPEv2Env:
         trained_name = agent.env_config.get("env")
     else:

@@ -83,6 +83,22 @@ def mpev2_env_ids() -> None:
         mpev2.register_rllib_envs()
 
 
+def mpev2_count_caps(env: str) -> list[Any]:
+    """FlickerFusion's cap tables of MPEv2 ``env`` in type order, as the algorithm receives them
+    through the contract (``rllib_ff.contract.inspect_env``: the env's ``ff_count_caps``)."""
+    from rllib_ff.contract import inspect_env
+
+    return list(inspect_env(mpev2.MPEv2Env({"env": env})).count_caps)
+
+
+def mpev2_intra_max(env: str, domain: Any = "in_domain") -> list[int]:
+    """``intra_max`` of MPEv2 ``env`` in ``domain`` in type order, through the contract."""
+    from rllib_ff.contract import env_intra_max
+
+    instance = mpev2.MPEv2Env({"env": env, "domain": domain})
+    return list(env_intra_max(instance, instance.entity_type_names))
+
+
 def pair_id(pair: tuple[str, str]) -> str:
     return f"{pair[0]}-{pair[1]}"
 

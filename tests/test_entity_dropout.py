@@ -448,7 +448,7 @@ def test_connector_episode_draw_over_many_envs(n_envs):
     end and restart: per episode one count per type and composition, shared by every agent; never a
     view without targets or without other agents when one exists; the state of finished episodes is
     dropped."""
-    from rllib_ff.connectors import mpev2_count_caps
+    from conftest import mpev2_count_caps
 
     connector = EntityDropout(type_caps=CAPS, n_train=N_TRAIN, count_caps=mpev2_count_caps("spread"), seed=1)
     episodes, most = run_envs_like_rllib(connector, n_envs=n_envs, n_episodes=n_envs + 4, explore=True)
@@ -474,7 +474,7 @@ def test_connector_episode_draw_over_many_envs(n_envs):
 def test_connector_without_da_rule_per_episode():
     """Evaluation, mode="uniform": one count per episode and type, used at every composition,
     U{0..max(0, n_reset + intra_max - n_train)}; in-domain nothing is dropped."""
-    from rllib_ff.connectors import mpev2_count_caps, mpev2_intra_max
+    from conftest import mpev2_count_caps, mpev2_intra_max
 
     for domain in ("in_domain", "ood1", "ood2"):
         intra = mpev2_intra_max("spread", domain)
@@ -506,10 +506,11 @@ def test_connector_without_da_rule_per_episode():
 
 
 def test_mpev2_count_caps_pickle():
-    """Connector arguments travel with checkpoints and to remote runners."""
+    """Connector arguments travel with checkpoints and to remote runners: the cap tables the
+    contract reads from an MPEv2 env are plain (picklable) dicts."""
     import pickle
 
-    from rllib_ff.connectors import mpev2_count_caps
+    from conftest import mpev2_count_caps
 
     caps = mpev2_count_caps("adversary")
     assert (

@@ -115,9 +115,10 @@ def test_reference_draw_on_a_real_env_runner():
 def test_runner_connector_takes_its_envs_intra_max(domain: str) -> None:
     """The EntityDropout piece an env runner builds reads intra_max from that runner's env (its
     domain), which the "without DA" evaluation rule's count range needs; a regression left it at 0."""
+    from conftest import mpev2_intra_max
     from ray.rllib.env.multi_agent_env_runner import MultiAgentEnvRunner
 
-    from rllib_ff.connectors import EntityDropout, mpev2_intra_max
+    from rllib_ff.connectors import EntityDropout
 
     cfg = build_config("spread", "ff_mlp_noda", seed=0, overrides=TINY, num_env_runners=0)
     cfg.environment(env_config={**cfg.env_config, "domain": domain})

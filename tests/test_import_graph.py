@@ -144,3 +144,61 @@ def test_no_import_cycle(level: str) -> None:
     if level == "packages":
         graph = package_graph(graph)
     assert find_cycle(graph) is None, f"import cycle between {level}: {' -> '.join(find_cycle(graph))}"
+
+
+#: The algorithm layer: QMIX, its modules, the connectors, FlickerFusion and the contract they read
+#: an env through. None of it may import MPEv2, directly or through another project module.
+ALGORITHM_LAYER = (
+    "rllib_ff.qmix",
+    "rllib_ff.modules",
+    "rllib_ff.connectors",
+    "rllib_ff.flicker_fusion",
+    "rllib_ff.contract",
+)
+
+
+def reachable(graph: Mapping[str, set[str]], start: str) -> dict[str, str]:
+    """Every module ``start`` imports, directly or not -> the module that imports it (for the path)."""
+    seen: dict[str, str] = {}
+    stack = [start]
+    while stack:
+        node = stack.pop()
+        for nxt in graph.get(node, ()):
+            if nxt not in seen and nxt != start:
+                seen[nxt] = node
+                stack.append(nxt)
+    return seen
+
+
+def test_the_algorithm_layer_imports_nothing_of_mpev2() -> None:
+    graph = file_graph()
+    layer = [m for m in graph if any(m == p or m.startswith(p + ".") for p in ALGORITHM_LAYER)]
+    assert "rllib_ff.qmix.torch.qmix_torch_learner" in layer and "rllib_ff.contract" in layer
+    for module in layer:
+        via = reachable(graph, module)
+        for target in via:
+            if target.split(".")[0] == "mpev2":
+                path = [target]
+                while path[-1] != module:
+                    path.append(via[path[-1]])
+                raise AssertionError(f"{module} imports MPEv2: {' <- '.join(path)}")
+    # The check has teeth: an edge added from the layer to MPEv2 is found.
+    assert "mpev2.core" in reachable({**graph, "rllib_ff.contract": {"mpev2.core"}}, "rllib_ff.qmix.qmix")
+
+
+def test_mpev2_produces_the_contracts_keys() -> None:
+    """MPEv2 defines its observation keys itself (it needs nothing of rllib_ff); they are the
+    contract's, value for value."""
+    import mpev2
+    from mpev2.core import NO_LAST_ACTION as MPEV2_NO_LAST_ACTION
+    from mpev2.pettingzoo_env import TEAM_RETURN as MPEV2_TEAM_RETURN
+
+    from rllib_ff import contract
+
+    names = [k for k in vars(contract.Keys) if k.isupper()]
+    assert names and {k: getattr(mpev2.Keys, k) for k in names} == {k: getattr(contract.Keys, k) for k in names}
+    assert [k for k in vars(mpev2.Keys) if k.isupper()] == names
+    assert (MPEV2_NO_LAST_ACTION, MPEV2_TEAM_RETURN) == (contract.NO_LAST_ACTION, contract.TEAM_RETURN)
+    env = mpev2.MPEv2Env({"env": "tag", "domain": "ood2"})
+    info = contract.inspect_env(env)  # checks the spaces against the contract
+    assert set(env.get_observation_space(info.agent_ids[0]).spaces) == set(contract.Keys.ALL)

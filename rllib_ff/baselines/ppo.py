@@ -46,7 +46,6 @@ import gymnasium as gym
 import mpev2
 import numpy as np
 import torch
-from mpev2.core import Keys
 from mpev2.domains import check_env
 from mpev2.rllib_env import ENV_ID
 from ray.rllib.algorithms.algorithm import Algorithm
@@ -58,7 +57,7 @@ from ray.rllib.core.rl_module.multi_rl_module import MultiRLModule, MultiRLModul
 from ray.rllib.core.rl_module.rl_module import RLModule, RLModuleSpec
 from ray.rllib.utils.metrics import ENV_RUNNER_RESULTS, NUM_ENV_STEPS_SAMPLED, NUM_ENV_STEPS_SAMPLED_LIFETIME
 
-from rllib_ff.contract import inspect_env
+from rllib_ff.contract import Keys, inspect_env
 from rllib_ff.env_runner import FreshEpisodeEnvRunner, root_entropy
 from rllib_ff.flicker_fusion import FlickerFusionSpec
 from rllib_ff.rollout import run_episodes

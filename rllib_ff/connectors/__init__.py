@@ -9,8 +9,6 @@ from rllib_ff.connectors.entity_dropout import (
     EntityDropoutTransform,
     drop_entities,
     entity_dropout_obs_transform,
-    mpev2_count_caps,
-    mpev2_intra_max,
 )
 from rllib_ff.connectors.entry_state import EntryState
 from rllib_ff.connectors.unbatch import UnbatchToIndividualItems
@@ -25,6 +23,4 @@ __all__ = [
     "UnbatchToIndividualItems",
     "drop_entities",
     "entity_dropout_obs_transform",
-    "mpev2_count_caps",
-    "mpev2_intra_max",
 ]

@@ -4,7 +4,7 @@ It follows the authors' reference code (which produced the paper's numbers); the
 Algorithm 1 text (a fresh ``Uniform(0, n)`` count every step) stays as the ``train_draw="step"``
 ablation.
 
-Observation layout (``mpev2.core``, ``rllib_ff.contract``): ``entities`` ``(E, F)`` and
+Observation layout (``rllib_ff.contract``): ``entities`` ``(E, F)`` and
 ``entity_mask`` ``(E,)`` hold the entity rows grouped by type in fixed blocks of ``type_caps[l]``
 rows, present entities first; type 0 is the learning agents and row 0 is the observing agent.
 
@@ -41,9 +41,10 @@ The count ``k_l``:
   every composition of the episode (in-domain ``w = 0``: nothing is dropped).
 
 ``count_caps`` default (None): the reference's table, agents (type 0) ``{1: (0, 0), 2: (0, 1), 3: (1, 1)}``,
-every other type ``{1: (0, 0), 2: (1, 1), 3: (2, 1)}``; :func:`mpev2_count_caps` gives an MPEv2
-env's (``mpev2.ff_count_caps``). ``intra_max``: the most entities of every type the episode's domain
-adds during an episode (default 0; :func:`mpev2_intra_max`).
+every other type ``{1: (0, 0), 2: (1, 1), 3: (2, 1)}``; an env gives its own through the contract
+(its ``ff_count_caps`` attribute, ``rllib_ff.contract.EnvInfo.count_caps``). ``intra_max``: the most
+entities of every type the episode's domain adds during an episode (default 0; the env's
+``intra_max`` attribute, ``rllib_ff.contract.env_intra_max``).
 
 Output: per type block the kept rows are packed, in their original order, into the first rows of
 the block, the rest of the block is zero, and ``entity_mask`` is 1 exactly on the kept rows. The
@@ -79,13 +80,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from mpev2 import Keys
-from mpev2.core import NO_LAST_ACTION
 from ray.rllib.connectors.connector_v2 import ConnectorV2
 from ray.rllib.env.single_agent_episode import SingleAgentEpisode
 from ray.rllib.utils.annotations import override
 
-from rllib_ff.contract import check_n_train
+from rllib_ff.contract import NO_LAST_ACTION, Keys, check_n_train
 
 #: Evaluation rules: DAED (the paper's method) and the reference's "without DA" ablation.
 MODES = ("domain_aware", "uniform")
@@ -100,21 +99,6 @@ MAX_IDLE_CALLS = 1000
 N_RESET, D0, D1, W = range(4)
 
 CountCaps = Sequence[Mapping[int, Sequence[int]] | None]
-
-
-def mpev2_count_caps(env: str) -> list[Mapping[int, tuple[int, int]] | None]:
-    """``count_caps`` of MPEv2 ``env`` in type order (None: a type that is never dropped)."""
-    import mpev2
-
-    # Plain dicts: connector arguments are pickled with checkpoints (a mappingproxy is not).
-    return [None if t is None else dict(t) for t in mpev2.domains.ff_count_caps(env).values()]
-
-
-def mpev2_intra_max(env: str, domain: Any = "in_domain") -> list[int]:
-    """``intra_max`` of MPEv2 ``env`` in ``domain``, in type order."""
-    import mpev2
-
-    return list(mpev2.domains.intra_max(env, domain).values())
 
 
 def _ints(name: str, value: Any) -> tuple[int, ...]:
@@ -393,7 +377,7 @@ class EntityDropout(ConnectorV2):
     before its default pieces::
 
         config.env_runners(env_to_module_connector=lambda env, spaces, device: EntityDropout(
-            type_caps=(7, 7), n_train=(4, 4), count_caps=mpev2_count_caps("spread")))
+            type_caps=(7, 7), n_train=(4, 4), count_caps=[AGENT_COUNT_CAPS, OTHER_COUNT_CAPS]))
 
     ``explore`` from the env runner selects training (True) or evaluation (False) dropout; ``None``
     is taken as True (RLlib's default ``explore``). ``seed=None`` seeds from OS entropy; on a

@@ -66,10 +66,10 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from mpev2 import Keys
-from mpev2.pettingzoo_env import TEAM_RETURN
 from mpev2.spaces import entity_observation_space
 from ray.rllib.env.multi_agent_env import MultiAgentEnv
+
+from rllib_ff.contract import TEAM_RETURN, Keys
 
 AGENTS = ("agent_0", "agent_1")
 N_ACTIONS = 2

@@ -1,7 +1,7 @@
 """The shared QMIX agent network as an RLlib (new API stack) ``TorchRLModule``.
 
 One :class:`QMIXAgentModule` is shared by all agents (parameter sharing). It reads the
-entity-observation dict of the env <-> algorithm contract (``mpev2.core``: ``entities`` ``(E, F)``
+entity-observation dict of the env <-> algorithm contract (``rllib_ff.contract``: ``entities`` ``(E, F)``
 rows grouped in fixed blocks of ``type_caps[l]`` rows per entity type, present entities first,
 the agent's own row first, zero padding rows; ``entity_mask``; ``last_action``; the attention
 backbone also ``entity_last_action``) and outputs one
@@ -126,7 +126,6 @@ from typing import Any, NamedTuple
 
 import gymnasium as gym
 import torch
-from mpev2 import Keys
 from ray.rllib.algorithms.dqn.dqn_learner import QF_PREDS
 from ray.rllib.core.columns import Columns
 from ray.rllib.core.learner.utils import make_target_network
@@ -137,7 +136,7 @@ from ray.rllib.utils.typing import NetworkType
 from torch import nn
 
 import rllib_ff.modules.native as native
-from rllib_ff.contract import check_n_train
+from rllib_ff.contract import Keys, check_n_train
 from rllib_ff.modules.packed_gru import packed_gru, packed_gru_with_frozen
 
 __all__ = [
