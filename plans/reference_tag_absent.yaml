@@ -9,4 +9,4 @@ methods: [qmix_mlp, ff_mlp]  # the reference's QMIX-MLP rule, on its own method 
 seeds: [1, 2]  # the seeds of plans/reference_tag.yaml
 budget: {total_env_steps: 1000000, test_interval: 50000, test_episodes: 10}  # the same as plans/reference_tag.yaml
 eval: {episodes: 30, seed: 50000}  # the same as plans/reference_tag.yaml
-overrides: {absent_agents: reference}  # the only difference: the reference's absent-agent rule
+overrides: {absent_agents: reference}  # the only difference: the reference's absent-agent rule (now the MLP default; explicit, so the plan means what it ran)

@@ -254,7 +254,7 @@ def test_shipped_plans() -> None:
     evidence.check_configs()
     ref = bm.load_plan(PLANS / "reference_tag.yaml")
     assert ref.envs == ("tag",) and ref.methods == ("qmix_mlp", "ff_mlp") and ref.seeds == (1, 2)
-    assert ref.budget("tag").total_env_steps == 1_000_000 and dict(ref.overrides) == {}
+    assert ref.budget("tag").total_env_steps == 1_000_000 and dict(ref.overrides) == {"absent_agents": "masked"}
     absent = bm.load_plan(PLANS / "reference_tag_absent.yaml")
     # The A/B differs from reference_tag's runs in the absent-agent rule only.
     assert dict(absent.overrides) == {"absent_agents": "reference"} and absent.methods == ref.methods

@@ -35,7 +35,8 @@ Defaults are the reference code's (the paper's appendix agrees): RMSprop (alpha 
 lr 3e-4, gamma 0.99, grad-norm clip 10, target copy every 200 episodes, replay 5000 episodes,
 batch 32 episodes, 8 updates per sampled batch, reward standardization on, absent agents
 ``absent_agents="masked"`` (:mod:`rllib_ff.modules.absent_agents`; ``"reference"``: the
-reference's QMIX-MLP rule, every agent slot from zero observations), the time limit
+reference's QMIX-MLP rule, every agent slot from zero observations, which the MPEv2 defaults of
+``tune_configs/defaults/`` set for the MLP backbone), the time limit
 terminal (``bootstrap_truncation=False``: an episode's last transition has no bootstrap term,
 whether it ended by termination or by truncation at the env's time limit; the reference's
 pymarl runner marks the time-limit step terminal, since MPEv2's envs report no

@@ -18,7 +18,6 @@ common:
   num_updates_per_iteration: 8  # gradient updates per sampled batch of parallel episodes (reference: training_iters)
   reward_standardization: true  # z-score the batch's rewards before the TD target (reference: on)
   bootstrap_truncation: false  # the time limit is terminal: no bootstrap on the last step (reference: so)
-  absent_agents: masked  # absent agent slots contribute nothing ("reference": every slot from zero observations, MLP only)
   num_envs_per_env_runner: 8  # parallel envs (reference: batch_size_run)
   attn_embed_dim: 128  # attention token width, agent network (reference: attn_embed_dim; the MLP ignores it)
   n_heads: 4  # attention heads of the agent and of the flex_qmix hypernetworks (reference: attn_n_heads)
@@ -30,9 +29,11 @@ common:
 mlp:
   mixer: qmix  # monotonic mixer, MLP hypernetworks over the flat state (the reference's qmix.yaml)
   hypernet_activation: abs  # mixing-weight activation
+  absent_agents: reference  # every agent slot runs from zero observations while absent and is mixed (the reference's QMIX-MLP; chosen by the A/B of results/reference/README.md)
 attention:
   mixer: flex_qmix  # monotonic mixer, attention hypernetworks over the entity rows with last actions (reference: flex_qmix)
   hypernet_activation: softmax  # mixing-weight activation: softmax over the embedding (reference: softmax_mixing_weights)
+  absent_agents: masked  # absent agents contribute nothing (the reference's attention agent zeroes their Q and its mixer masks them)
 qmix_mlp:
   epsilon: [[0, 1.0], [500000, 0.05]]  # [[env_step, value], ...] linear from 1.0 to 0.05 over 500000 steps
   lr: 0.0003  # RMSprop learning rate
