@@ -73,7 +73,8 @@ atomically, into ``<out>/<name>/``:
   printed IQM;
 - ``curves.png``: one subplot per benchmark (rows = envs, columns = OOD1 / OOD2): per method the
   mean over seeds of the periodic greedy evaluation return in that OOD domain against env steps
-  (the mean over seeds of each point's env steps), shaded ± std over seeds (``ddof=0``);
+  (the mean over seeds of each point's env steps), shaded over the range of the seeds (lowest to
+  highest seed at each point; :mod:`rllib_ff.benchmark.plots`);
 - ``boxplot.png``: one subplot per benchmark: per method a box (quartiles, whiskers 1.5 IQR) of
   the per-seed final returns (each seed's mean over the final evaluation's episodes; raw team
   returns, not normalised: each benchmark has its own axis), with the per-seed values as dots;
