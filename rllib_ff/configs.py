@@ -17,7 +17,7 @@ Sweeps, ``tune_configs/<env>/<method>.yaml`` (:func:`load_sweep_config`), exactl
 - ``env`` (one of ``mpev2.ENVS``) and ``method`` (one of ``METHODS``): must match the file's
   location when it lies under ``tune_configs/``;
 - ``num_samples``: a positive int (Tune's ``num_samples``: trials drawn, or repeats of a grid);
-- ``metric`` (one of :data:`METRICS`, the first is the default) and ``mode`` (:data:`MODES`);
+- ``metric`` (one of :data:`METRICS`, the first is the default) and ``mode`` (:data:`METRIC_MODES`);
 - ``budget``: exactly :data:`BUDGET_KEYS`, positive ints;
 - ``search_space``: QMIXConfig ``training()`` / env-runner key -> exactly one sampler
   ``{name: args}`` with ``name`` in :data:`SAMPLERS`: ``choice`` / ``grid`` ``[v, ...]``,
@@ -263,7 +263,8 @@ SWEEP_KEYS = ("env", "method", "num_samples", "metric", "mode", "budget", "searc
 SAMPLERS = ("choice", "grid", "uniform", "loguniform", "randint")
 #: Tuning metrics a trial reports; the first (greedy in-domain team return) is the default.
 METRICS = (EVAL_RETURN, TRAIN_RETURN, eval_return("ood1"), eval_return("ood2"))
-MODES = ("max", "min")
+#: Directions a sweep can optimise its metric in (its ``mode``).
+METRIC_MODES = ("max", "min")
 #: Domains each metric needs evaluated (in-domain always: it is the default metric's).
 METRIC_DOMAINS: Mapping[str, tuple[str, ...]] = MappingProxyType(
     {
@@ -421,7 +422,7 @@ def load_sweep_config(path: str | Path) -> SweepConfig:
     if not is_int(num_samples) or num_samples <= 0:
         raise ValueError(f"{path}: num_samples must be a positive int, got {num_samples!r}")
     metric = one_of("metric", METRICS)
-    mode = one_of("mode", MODES)
+    mode = one_of("mode", METRIC_MODES)
 
     budget = check_budget(str(path), data["budget"])
 

@@ -20,7 +20,7 @@ A team trained with FlickerFusion is evaluated through the dropout of the spec i
 carries (its ``mode``: domain-aware by default), in the evaluated domain; no parameters are added
 in any domain. The checkpoint's training env is checked (another MPEv2 env is refused) and its
 shape-fixing env settings (:data:`SHAPE_ENV_CONFIG_KEYS`: ``max_entities``) are carried over, see
-:func:`evaluation_env_config`.
+:func:`mpev2_eval_env_config`.
 """
 
 from __future__ import annotations
@@ -124,7 +124,7 @@ def _seed(agent: TrainedAgent, seed: int | None) -> int:
     return evaluation_seed(agent.seed) if seed is None else int(seed)
 
 
-def evaluation_env_config(checkpoint: Team, env: str, domain: str) -> dict[str, Any]:
+def mpev2_eval_env_config(checkpoint: Team, env: str, domain: str) -> dict[str, Any]:
     """The ``MPEv2Env`` config :func:`evaluate` uses: ``env``, ``domain``, the evaluation window and the
     checkpoint's ``SHAPE_ENV_CONFIG_KEYS``; ``ValueError`` if it was trained on another MPEv2 env."""
     mpev2.domains.check_env(env)
@@ -199,7 +199,7 @@ def evaluate(
     ``{"explore": True}`` for the training draw (``scripts/evaluate.py --dropout``).
     """
     agent = _agent(checkpoint)
-    env_config = evaluation_env_config(agent, env, domain)
+    env_config = mpev2_eval_env_config(agent, env, domain)
     seed = _seed(agent, seed)
     returns = _play(agent, env_config, episodes=episodes, seed=seed, obs_transform=obs_transform, dropout=dropout)
     return EvalResult(env, domain, seed, returns, n_params=count_parameters(agent.module))
@@ -211,7 +211,7 @@ def evaluate_random(checkpoint: Team, env: str, domain: str, episodes: int = 15,
     the same env settings and reset seeds ``seed + i``, so the two results pair episode by episode
     (:func:`paired_difference`). ``n_params`` is 0."""
     agent = _agent(checkpoint)
-    env_config = evaluation_env_config(agent, env, domain)
+    env_config = mpev2_eval_env_config(agent, env, domain)
     seed = _seed(agent, seed)
     e = mpev2.MPEv2Env(env_config)
     try:
@@ -262,7 +262,7 @@ def render_episode(
     from mpev2.render import write_animation
 
     agent = _agent(checkpoint)
-    env_config = {**evaluation_env_config(agent, env, domain), "render_mode": "rgb_array"}
+    env_config = {**mpev2_eval_env_config(agent, env, domain), "render_mode": "rgb_array"}
     frames: list[np.ndarray] = []
     _play(agent, env_config, episodes=1, seed=seed, obs_transform=obs_transform, frames=frames)
     return write_animation(frames, path, fps=fps)
@@ -279,9 +279,9 @@ __all__ = [
     "dropout_spec",
     "evaluate",
     "evaluate_random",
-    "evaluation_env_config",
     "load_agent_module",
     "load_trained_agent",
+    "mpev2_eval_env_config",
     "paired_difference",
     "render_episode",
     "trained_agent",

@@ -6,7 +6,7 @@ Runs one greedy episode (reset seed ``--seed``, the evaluation entry window, Fli
 evaluation dropout for FF checkpoints: what ``rllib_ff.evaluate`` runs) and draws the attention
 weights of every agent (rows) over every entity (columns, labelled by type) at ``t = t_max // 2``,
 averaged over the heads; entities FlickerFusion dropped from an agent's view are hatched (weight
-0). Two checkpoints are drawn side by side, on the same episode. See ``rllib_ff/attention.py``.
+0). Two checkpoints are drawn side by side, on the same episode. See ``rllib_ff/attention_maps.py``.
 Exit codes: 0 written, 1 bad checkpoint, 2 bad arguments.
 """
 
@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"CHECKPOINT: give 1 or {MAX_CHECKPOINTS} checkpoints, got {len(args.checkpoints)}")
     if not args.out.lower().endswith(".png"):
         p.error(f"--out must end in .png, got {args.out!r}")
-    from rllib_ff.attention import attention_snapshot, plot_attention
+    from rllib_ff.attention_maps import attention_snapshot, plot_attention
 
     try:
         snapshots = [attention_snapshot(c, args.env, args.domain, seed=args.seed) for c in args.checkpoints]

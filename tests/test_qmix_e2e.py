@@ -284,7 +284,7 @@ def test_restored_algorithm_evaluates_identically(spread_run: dict[str, Any], re
 @pytest.mark.slow
 def test_agent_module_alone_evaluates_like_the_algorithm(spread_run: dict[str, Any]) -> None:
     # Same env settings: the config's env_config + the evaluation window, as rllib_ff.evaluate builds.
-    env_config = rllib_ff.evaluation.evaluation_env_config(spread_run["path"], SPREAD, "in_domain")
+    env_config = rllib_ff.evaluation.mpev2_eval_env_config(spread_run["path"], SPREAD, "in_domain")
     assert env_config == {"env": SPREAD, "domain": "in_domain", "evaluation": True}
     assert spread_run["config"].env_config == {"domain": "in_domain"}
     ours, theirs = spread_run["eval_env"].par_env, mpev2.MPEv2Env(env_config).par_env

@@ -21,7 +21,7 @@ from ray.rllib.utils.metrics import ALL_MODULES, LEARNER_RESULTS
 from test_scripts_env import load_script
 
 import rllib_ff
-from rllib_ff.attention import attention_snapshot
+from rllib_ff.attention_maps import attention_snapshot
 from rllib_ff.configs import METHODS
 from rllib_ff.experiment import build_config
 from rllib_ff.qmix.constants import LOSS, REFIL_IM_LOSS, TD_LOSS

@@ -128,7 +128,7 @@ def attention_snapshot(
     from mpev2 import Keys
     from mpev2.scenarios import SCENARIOS
 
-    from rllib_ff.evaluation import evaluation_env_config, load_trained_agent
+    from rllib_ff.evaluation import load_trained_agent, mpev2_eval_env_config
     from rllib_ff.rollout import RecurrentModulePolicy, run_episodes
 
     if env not in mpev2.ENVS:
@@ -145,7 +145,7 @@ def attention_snapshot(
             f"checkpoint {str(checkpoint)!r}: its agent network has backbone={backbone!r}, which has no attention "
             f"weights; allowed: {list(ATTENTION_BACKBONES)} (methods qmix_attention, ff_attention, refil, ...)"
         )
-    env_config = evaluation_env_config(agent, env, domain)
+    env_config = mpev2_eval_env_config(agent, env, domain)
     step = SCENARIOS[env].t_max // 2
     rollout_env = mpev2.MPEv2Env(env_config)
     spec = agent.flicker_fusion
