@@ -105,9 +105,22 @@ DISPLAY_NAMES: Mapping[str, str] = MappingProxyType(
 )
 
 
+#: A report's name for a method without FlickerFusion evaluated through FlickerFusion's
+#: domain-aware view (the evaluation-time-dropout-only row): the method's name + this.
+FF_EVAL_SUFFIX = "+ff_eval"
+
+
 def display_name(method: str) -> str:
-    """``method``'s name in figures (:data:`DISPLAY_NAMES`; a name not in it is shown as it is)."""
+    """``method``'s name in figures (:data:`DISPLAY_NAMES`, ``"QMIX-MLP + FF eval"`` for
+    ``"qmix_mlp+ff_eval"``; a name not in it is shown as it is)."""
+    if method.endswith(FF_EVAL_SUFFIX):
+        return display_name(method[: -len(FF_EVAL_SUFFIX)]) + " + FF eval"
     return DISPLAY_NAMES.get(method, method)
+
+
+def has_flicker_fusion(method: str) -> bool:
+    """Whether ``method`` (:data:`METHODS`) trains with FlickerFusion."""
+    return bool((check_method(method).get(FLICKER_FUSION) or {}).get("enabled"))
 
 
 def check_method(method: str) -> Mapping[str, Any]:

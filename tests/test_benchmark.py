@@ -290,7 +290,11 @@ def test_run_rejects_unknown_eval_domains() -> None:
 
 
 # ====================================================================== reports (no training)
-def fake_runs(bench: Path, plan: bm.Plan, rng: np.random.Generator, skip: tuple = ()) -> None:
+def fake_runs(bench: Path, plan: bm.Plan, rng: np.random.Generator, skip: tuple = (), ff_eval: bool = False) -> None:
+    """Run folders with a final evaluation and an eval.csv (no checkpoint); ``ff_eval``: the runs
+    without FlickerFusion also get their dropout-only evaluation."""
+    from rllib_ff.configs import has_flicker_fusion
+
     for env, method, seed in plan.runs():
         if (env, method, seed) in skip:
             continue
@@ -298,6 +302,10 @@ def fake_runs(bench: Path, plan: bm.Plan, rng: np.random.Generator, skip: tuple 
         out.mkdir(parents=True)
         returns = {d: rng.normal(-100, 10, plan.evaluation.episodes).tolist() for d in bm.EVAL_DOMAINS}
         done = {"episodes": plan.evaluation.episodes, "seed": plan.evaluation.seed, "returns": returns}
+        if ff_eval and not has_flicker_fusion(method):
+            done[bm.FF_EVAL_RETURNS] = {
+                d: rng.normal(-90, 10, plan.evaluation.episodes).tolist() for d in bm.EVAL_DOMAINS
+            }
         (out / bm.FINAL_EVAL).write_text(json.dumps(done))
         (out / bm.RUN_SPEC).write_text(json.dumps(plan.run_spec(env, method, seed)))
         rows = {"env_steps": [0, 400, 800]}
@@ -309,21 +317,82 @@ def fake_runs(bench: Path, plan: bm.Plan, rng: np.random.Generator, skip: tuple 
         pd.DataFrame(rows).to_csv(out / EVAL_CSV, index=False)
 
 
+def finish_fake_runs(bench: Path, plan: bm.Plan) -> None:
+    """Mark :func:`fake_runs`' runs finished (a run state saying so), as a trained run's checkpoint does."""
+    from rllib_ff.experiment import CHECKPOINT_DIR
+
+    for r in plan.runs():
+        out = bm.run_dir(bench, *r)
+        (out / CHECKPOINT_DIR).mkdir(exist_ok=True)
+        state = {"rows": [], "env_steps": 800, "next_test": 1200, "finished": True}
+        (out / CHECKPOINT_DIR / RUN_STATE).write_text(json.dumps(state))
+
+
+def test_qmix_runs_get_the_dropout_only_evaluation_row(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A run without FlickerFusion is also evaluated through FlickerFusion's domain-aware view (same
+    episodes and reset seeds) into ``returns_ff_eval``; until it has that, it is not done (scheduled
+    again, which evaluates without training; its earlier returns are kept); the report gives it a row
+    ``qmix_mlp+ff_eval`` ("QMIX-MLP + FF eval") in every table, compared with the baseline, and
+    leaves it out of the figures."""
+    import rllib_ff.evaluation as evaluation
+    from rllib_ff.benchmark.run import evaluate_run
+
+    plan = bm.load_plan(write_plan(tmp_path, GOOD_PLAN))
+    bench = tmp_path / "out" / plan.name
+    fake_runs(bench, plan, np.random.default_rng(0))
+    finish_fake_runs(bench, plan)
+    qmix, ff = bm.run_dir(bench, "spread", "qmix_mlp", 0), bm.run_dir(bench, "spread", "ff_mlp", 0)
+    before = json.loads((qmix / bm.FINAL_EVAL).read_text())
+    assert not bm.run_done(plan, qmix, "qmix_mlp") and bm.run_done(plan, ff, "ff_mlp")
+    calls = []
+
+    class Result:
+        def __init__(self, returns: list[float]) -> None:
+            self.returns = returns
+
+    def fake_evaluate(checkpoint, env, domain, *, episodes, seed, dropout=None):
+        calls.append((domain, episodes, seed, dropout))
+        return Result([7.0] * episodes)
+
+    monkeypatch.setattr(evaluation, "evaluate", fake_evaluate)
+    assert evaluate_run(plan, "spread", "ff_mlp", ff, log=lambda s: None) == json.loads(
+        (ff / bm.FINAL_EVAL).read_text()
+    )
+    assert calls == [], "a FlickerFusion run's complete final evaluation is reused"
+    for seed in plan.seeds:
+        evaluate_run(plan, "spread", "qmix_mlp", bm.run_dir(bench, "spread", "qmix_mlp", seed), log=lambda s: None)
+    assert calls == [(d, 3, 50000, {"mode": "domain_aware"}) for _ in plan.seeds for d in bm.EVAL_DOMAINS]
+    after = json.loads((qmix / bm.FINAL_EVAL).read_text())
+    assert after["returns"] == before["returns"] and after["returns_ff_eval"] == {d: [7.0] * 3 for d in bm.EVAL_DOMAINS}
+    assert bm.run_done(plan, qmix, "qmix_mlp")
+
+    bm.write_reports(plan, bench, log=lambda s: None)
+    results = pd.read_csv(bench / bm.RESULTS_CSV)
+    assert set(results["method"]) == {"qmix_mlp", "qmix_mlp+ff_eval", "ff_mlp"}
+    row = results[results["method"] == "qmix_mlp+ff_eval"]
+    assert len(row) == len(plan.seeds) * 3 * 3 and set(row["team_return"]) == {7.0}
+    table = (bench / bm.TABLE_MD).read_text()
+    rows = [line.split("|")[1].strip() for line in table.splitlines() if line.startswith("| ") and "OOD1" not in line]
+    assert rows[:3] == ["qmix_mlp", "qmix_mlp+ff_eval", "ff_mlp"], rows
+    assert "## qmix_mlp+ff_eval against qmix_mlp" in table and "FlickerFusion at evaluation only" in table
+    assert "qmix_mlp+ff_eval" in (bench / bm.IQM_MD).read_text()
+    from rllib_ff.configs import display_name
+
+    assert display_name("qmix_mlp+ff_eval") == "QMIX-MLP + FF eval"
+
+
 def test_collected_runs_leave_their_lock_behind(tmp_path: Path) -> None:
     """Run folders collected from ``--storage`` into ``--out`` are finished records: their ``run.lock``
     (the trainer's pid and host) is not copied, everything else is."""
     from rllib_ff.benchmark.trials import collect_runs
-    from rllib_ff.experiment import CHECKPOINT_DIR, LOCK_FILE
+    from rllib_ff.experiment import LOCK_FILE
 
     plan = bm.load_plan(write_plan(tmp_path, GOOD_PLAN))
     storage, bench = tmp_path / "storage" / plan.name, tmp_path / "out" / plan.name
-    fake_runs(storage, plan, np.random.default_rng(0))
+    fake_runs(storage, plan, np.random.default_rng(0), ff_eval=True)
+    finish_fake_runs(storage, plan)
     for r in plan.runs():
-        src = bm.run_dir(storage, *r)
-        (src / CHECKPOINT_DIR).mkdir()
-        state = {"rows": [], "env_steps": 800, "next_test": 1200, "finished": True}
-        (src / CHECKPOINT_DIR / RUN_STATE).write_text(json.dumps(state))
-        (src / LOCK_FILE).write_text("pid 1 host elsewhere\n")
+        (bm.run_dir(storage, *r) / LOCK_FILE).write_text("pid 1 host elsewhere\n")
     assert collect_runs(plan, storage, bench, log=lambda s: None) == len(plan.runs())
     for r in plan.runs():
         src, dst = bm.run_dir(storage, *r), bm.run_dir(bench, *r)
@@ -658,8 +727,8 @@ def test_failing_run_is_retried_then_named(
     assert error_file and "injected failure" in Path(error_file[1]).read_text()
     record = json.loads((failing / bm.TRIAL_RECORD).read_text())
     assert record["attempt"] == 2 and "injected failure" in record["error"], record
-    assert bm.run_done(plan, other) and json.loads((other / bm.TRIAL_RECORD).read_text())["trained"]
-    assert not bm.run_done(plan, failing)
+    assert bm.run_done(plan, other, "ff_mlp") and json.loads((other / bm.TRIAL_RECORD).read_text())["trained"]
+    assert not bm.run_done(plan, failing, "qmix_mlp")
     for r, mtime in kept.items():
         assert (bm.run_dir(bench, *r) / "checkpoint").stat().st_mtime_ns == mtime, r
     assert (bench / "results.csv").stat().st_mtime_ns == report, "no report while a run is missing"

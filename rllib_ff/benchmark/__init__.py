@@ -40,7 +40,11 @@ at once as the Ray cluster fits (:mod:`rllib_ff.benchmark.trials`: scheduling, r
 2. evaluates the final checkpoint with :func:`rllib_ff.evaluate` (the agent module alone,
    greedy, FlickerFusion's dropout for FF methods) in ood1, ood2 and in_domain (for reference),
    ``eval.episodes`` episodes each with reset seeds ``eval.seed + i``, the same for every run,
-   into ``final_eval.json`` (skipped when it exists for the same episodes and seed);
+   into ``final_eval.json`` (skipped when it exists for the same episodes and seed); a run of a
+   method without FlickerFusion is evaluated a second time, on the same episodes, through
+   FlickerFusion's domain-aware view (``returns_ff_eval``, :data:`FF_EVAL_RETURNS`: the
+   evaluation-time-dropout-only row ``<method>+ff_eval`` of the report). A finished run whose
+   ``final_eval.json`` lacks a part is scheduled again and only evaluated;
 
 then, once every run is done (a run that still fails after Tune's retries is named in
 :class:`BenchmarkFailed`, and no report is written), :func:`write_reports` writes, each file
@@ -50,7 +54,8 @@ atomically, into ``<out>/<name>/``:
   ``env, domain, benchmark, method, seed, episode, eval_seed, team_return, env_steps``
   (``benchmark`` = ``"<env> OOD1"``, ``"<env> OOD2"`` or ``"<env> in-domain"``; ``eval_seed`` the
   episode's reset seed; ``env_steps`` the run's training env steps; ``team_return`` the
-  episode's team return, the paper's metric);
+  episode's team return, the paper's metric; ``method`` ``<method>+ff_eval`` for a dropout-only
+  evaluation, which the tables show as a row after its method and the figures leave out);
 - ``curves.csv``: the periodic evaluations of all runs, long form: ``env, method, seed, point,
   env_steps, domain, team_return_mean, team_return_std`` (``point``: the evaluation's index in
   its run, 0 = before training);
@@ -106,6 +111,7 @@ from rllib_ff.benchmark.plan import (
     DOMAIN_LABELS,
     EVAL_DOMAINS,
     EVAL_KEYS,
+    FF_EVAL_RETURNS,
     FINAL_EVAL,
     METHOD_KEYS,
     NAME_RE,
@@ -191,6 +197,7 @@ __all__ = [
     "DOMAIN_LABELS",
     "EVAL_DOMAINS",
     "EVAL_KEYS",
+    "FF_EVAL_RETURNS",
     "FINAL_EVAL",
     "IQM_MD",
     "IQM_TRIM",

@@ -45,6 +45,9 @@ NAME_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
 RUNS_DIR = "runs"
 RUN_SPEC = "run.json"
 FINAL_EVAL = "final_eval.json"
+#: ``final_eval.json`` key, runs without FlickerFusion only: the same final evaluation through
+#: FlickerFusion's domain-aware view (reported as method ``<method>+ff_eval``, configs.FF_EVAL_SUFFIX).
+FF_EVAL_RETURNS = "returns_ff_eval"
 
 
 @dataclass(frozen=True)

@@ -12,10 +12,19 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from rllib_ff.benchmark.plan import EVAL_DOMAINS, FINAL_EVAL, OOD_DOMAINS, RUN_SPEC, Plan, benchmark_label, run_dir
+from rllib_ff.benchmark.plan import (
+    EVAL_DOMAINS,
+    FF_EVAL_RETURNS,
+    FINAL_EVAL,
+    OOD_DOMAINS,
+    RUN_SPEC,
+    Plan,
+    benchmark_label,
+    run_dir,
+)
 from rllib_ff.benchmark.plots import plot_boxplot, plot_curves, plot_uncertainty
 from rllib_ff.benchmark.stats import BOOTSTRAP_RESAMPLES, difference_summary, iqm_summary, seed_summary
-from rllib_ff.configs import is_int
+from rllib_ff.configs import FF_EVAL_SUFFIX, is_int
 from rllib_ff.metrics import ENV_STEPS
 
 RESULTS_CSV = "results.csv"
@@ -227,9 +236,13 @@ def collect(plan: Plan, bench_dir: Path) -> tuple[pd.DataFrame, pd.DataFrame, li
         check_run_against_plan(plan, env, method, seed, out, done)
         ev = read_eval_csv(out / EVAL_CSV, columns)
         env_steps = int(ev[ENV_STEPS].iloc[-1])
-        for d in EVAL_DOMAINS:
-            for i, r in enumerate(done["returns"][d]):
-                results.append((env, d, benchmark_label(env, d), method, seed, i, done["seed"] + i, r, env_steps))
+        evaluations = [(method, done["returns"])]
+        if FF_EVAL_RETURNS in done:  # a run without FlickerFusion, evaluated through its view too
+            evaluations.append((method + FF_EVAL_SUFFIX, done[FF_EVAL_RETURNS]))
+        for name, returns in evaluations:
+            for d in EVAL_DOMAINS:
+                for i, r in enumerate(returns[d]):
+                    results.append((env, d, benchmark_label(env, d), name, seed, i, done["seed"] + i, r, env_steps))
         for d in EVAL_DOMAINS:
             mean_col, std_col = domain_columns(d)
             if mean_col not in ev:
@@ -241,6 +254,13 @@ def collect(plan: Plan, bench_dir: Path) -> tuple[pd.DataFrame, pd.DataFrame, li
         pd.DataFrame(curves, columns=list(CURVE_COLUMNS)),
         missing,
     )
+
+
+def report_methods(plan: Plan, results: pd.DataFrame) -> list[str]:
+    """The table rows: the plan's methods in order, each followed by its evaluation-time-dropout-only
+    row (``<method>+ff_eval``) where the results have one."""
+    present = set(results["method"])
+    return [n for m in plan.methods for n in (m, m + FF_EVAL_SUFFIX) if n == m or n in present]
 
 
 def format_differences(results: pd.DataFrame, methods: Sequence[str]) -> list[str]:
@@ -301,6 +321,12 @@ def write_reports(
     if results.empty:
         raise ValueError(f"{bench_dir}: no finished runs of plan {plan.source} to report")
     header = _report_header(plan, missing)
+    methods = report_methods(plan, results)
+    if any(m.endswith(FF_EVAL_SUFFIX) for m in methods):
+        header.append(
+            f"`<method>{FF_EVAL_SUFFIX}`: that method's final checkpoints (trained without FlickerFusion) evaluated "
+            "through FlickerFusion's domain-aware view, on the same episodes: FlickerFusion at evaluation only."
+        )
     n_seeds = results.groupby(["env", "method"])["seed"].nunique()
     seeds_note = f"{n_seeds.min()}" if n_seeds.min() == n_seeds.max() else f"{n_seeds.min()}-{n_seeds.max()}"
     table = [
@@ -312,12 +338,12 @@ def write_reports(
         f"{plan.evaluation.episodes} evaluation episodes. Higher is better; best per column **bold**, second "
         "<u>underlined</u> (on the printed means; ties share the mark).",
         "",
-        format_table(results, plan.methods, plan.envs),
+        format_table(results, methods, plan.envs),
         "",
-        *format_differences(results, plan.methods),
+        *format_differences(results, methods),
         "## In-domain (the training domain, for reference)",
         "",
-        format_table(results, plan.methods, plan.envs, domains=("in_domain",)),
+        format_table(results, methods, plan.envs, domains=("in_domain",)),
         "",
     ]
     iqm_lines = [
@@ -329,7 +355,7 @@ def write_reports(
         f"pooled [95 % percentile bootstrap CI, {BOOTSTRAP_RESAMPLES} resamples of seeds, then of episodes within "
         "each seed]. Best per column **bold**, second <u>underlined</u>.",
         "",
-        format_iqm_table(results, plan.methods, plan.envs),
+        format_iqm_table(results, methods, plan.envs),
         "",
     ]
     paths = {name: bench_dir / name for name in REPORT_FILES}
@@ -338,8 +364,9 @@ def write_reports(
     atomic_write_text(paths[TABLE_MD], "\n".join(table))
     atomic_write_text(paths[IQM_MD], "\n".join(iqm_lines))
     plot_curves(plan, curves, paths[CURVES_PNG])
-    plot_boxplot(plan, results, paths[BOXPLOT_PNG])
-    plot_uncertainty(plan, results, paths[UNCERTAINTY_PNG])
+    trained = results[results["method"].isin(plan.methods)]  # the figures show the trained methods only
+    plot_boxplot(plan, trained, paths[BOXPLOT_PNG])
+    plot_uncertainty(plan, trained, paths[UNCERTAINTY_PNG])
     log(
         f"[benchmark] wrote {', '.join(REPORT_FILES)} in {bench_dir}"
         + (f" ({len(missing)} missing)" if missing else "")

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from rllib_ff.benchmark.plan import EVAL_DOMAINS, FINAL_EVAL, RUN_SPEC, Plan
+from rllib_ff.benchmark.plan import EVAL_DOMAINS, FF_EVAL_RETURNS, FINAL_EVAL, RUN_SPEC, Plan
 
 
 def write_json(path: Path, obj: Any) -> None:
@@ -52,11 +52,21 @@ def final_eval(plan: Plan, out: Path) -> dict[str, Any] | None:
     return done if done.get("episodes") == ev.episodes and done.get("seed") == ev.seed else None
 
 
-def run_done(plan: Plan, out: Path) -> bool:
-    """Whether ``out`` holds a finished training and the plan's final evaluation of it."""
+def final_eval_complete(done: dict[str, Any] | None, method: str) -> bool:
+    """Whether a run's final evaluation ``done`` (:func:`final_eval`) holds everything the report
+    needs: for a method without FlickerFusion also :data:`FF_EVAL_RETURNS`."""
+    from rllib_ff.configs import has_flicker_fusion
+
+    return done is not None and (has_flicker_fusion(method) or FF_EVAL_RETURNS in done)
+
+
+def run_done(plan: Plan, out: Path, method: str) -> bool:
+    """Whether ``out`` holds a finished training of ``method`` and the plan's complete final
+    evaluation of it (:func:`final_eval_complete`); a finished run without it is scheduled again,
+    which evaluates it without training (:func:`train_run`, :func:`evaluate_run`)."""
     from rllib_ff.experiment import is_finished
 
-    return out.is_dir() and is_finished(out) and final_eval(plan, out) is not None
+    return out.is_dir() and is_finished(out) and final_eval_complete(final_eval(plan, out), method)
 
 
 def train_run(
@@ -106,20 +116,39 @@ def train_run(
     return True
 
 
-def evaluate_run(plan: Plan, env: str, out: Path, *, log: Callable[[str], None]) -> dict[str, Any]:
-    """The final evaluation of the run in ``out`` (``final_eval.json``; reused when it matches the plan)."""
+def evaluate_run(plan: Plan, env: str, method: str, out: Path, *, log: Callable[[str], None]) -> dict[str, Any]:
+    """The final evaluation of the run in ``out`` (``final_eval.json``; reused when it matches the plan).
+
+    A run of a method without FlickerFusion is also evaluated through FlickerFusion's domain-aware
+    view (its checkpoint, the same episodes and reset seeds; ``rllib_ff.evaluate(...,
+    dropout={"mode": "domain_aware"})``) into :data:`FF_EVAL_RETURNS`: the evaluation-time-dropout-
+    only row of the report. A matching ``final_eval.json`` without it gets it added."""
+    from rllib_ff.configs import has_flicker_fusion
     from rllib_ff.evaluation import evaluate
     from rllib_ff.experiment import CHECKPOINT_DIR
 
+    wants_ff_eval = not has_flicker_fusion(method)
     done = final_eval(plan, out)
-    if done is not None:
+    if final_eval_complete(done, method):
         return done
     ev = plan.evaluation
-    returns = {}
-    for d in EVAL_DOMAINS:
-        res = evaluate(out / CHECKPOINT_DIR, env, d, episodes=ev.episodes, seed=ev.seed)
-        returns[d] = res.returns
-    done = {"episodes": ev.episodes, "seed": ev.seed, "returns": returns}
+    checkpoint = out / CHECKPOINT_DIR
+
+    def play(**dropout: Any) -> dict[str, list[float]]:
+        kwargs = {"dropout": dropout} if dropout else {}
+        return {
+            d: evaluate(checkpoint, env, d, episodes=ev.episodes, seed=ev.seed, **kwargs).returns for d in EVAL_DOMAINS
+        }
+
+    if done is None:
+        done = {"episodes": ev.episodes, "seed": ev.seed, "returns": play()}
+    if wants_ff_eval:
+        done[FF_EVAL_RETURNS] = play(mode="domain_aware")
     write_json(out / FINAL_EVAL, done)
-    log(f"[benchmark] {out}: final eval " + "  ".join(f"{d}={np.mean(r):.2f}" for d, r in returns.items()))
+    for key in ("returns", FF_EVAL_RETURNS):
+        if key in done:
+            log(
+                f"[benchmark] {out}: final eval {key} "
+                + "  ".join(f"{d}={np.mean(r):.2f}" for d, r in done[key].items())
+            )
     return done

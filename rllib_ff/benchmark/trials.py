@@ -166,7 +166,7 @@ def benchmark_trial(
             num_env_runners=num_env_runners,
             num_gpus_per_learner=num_gpus_per_learner,
         )
-        done = evaluate_run(plan, env, out, log=log)
+        done = evaluate_run(plan, env, method, out, log=log)
     except BaseException as err:
         write_json(out / TRIAL_RECORD, {**record, "end": time.time(), "error": f"{type(err).__name__}: {err}"})
         raise
@@ -200,7 +200,7 @@ def collect_runs(plan: Plan, storage_bench: Path, bench_dir: Path, *, log: Calla
     copied = 0
     for env, method, seed in plan.runs():
         src, dst = run_dir(storage_bench, env, method, seed), run_dir(bench_dir, env, method, seed)
-        if not run_done(plan, src) or (run_done(plan, dst) and _same_run(src, dst)):
+        if not run_done(plan, src, method) or (run_done(plan, dst, method) and _same_run(src, dst)):
             continue
         dst.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(dir=dst.parent, prefix=f".{dst.name}."))
@@ -216,8 +216,8 @@ def collect_runs(plan: Plan, storage_bench: Path, bench_dir: Path, *, log: Calla
 
 
 def _scheduled(plan: Plan, bench_dir: Path, storage_bench: Path, *, log: Callable[[str], None]) -> list[str]:
-    """The runs to train (step 1 of the module docstring), by :func:`run_name`."""
-    from rllib_ff.experiment import CHECKPOINT_DIR
+    """The runs to train or evaluate (step 1 of the module docstring), by :func:`run_name`."""
+    from rllib_ff.experiment import CHECKPOINT_DIR, is_finished
 
     todo = []
     for env, method, seed in plan.runs():
@@ -225,10 +225,12 @@ def _scheduled(plan: Plan, bench_dir: Path, storage_bench: Path, *, log: Callabl
         folders = [run_dir(bench_dir, env, method, seed), run_dir(storage_bench, env, method, seed)]
         for out in folders:
             check_run_spec(plan, env, method, seed, out)
-        if any(run_done(plan, out) for out in folders):
+        if any(run_done(plan, out, method) for out in folders):
             log(f"[benchmark] {name}: finished run exists, not trained again")
             continue
-        if (folders[1] / CHECKPOINT_DIR).is_dir():
+        if any(is_finished(out) for out in folders if out.is_dir()):
+            log(f"[benchmark] {name}: finished run, its final evaluation incomplete: evaluating it (no training)")
+        elif (folders[1] / CHECKPOINT_DIR).is_dir():
             log(f"[benchmark] {name}: unfinished run (killed?), training it again from the start")
         todo.append(name)
     return todo
@@ -343,7 +345,7 @@ def run_benchmark(
     collect_runs(plan, storage_bench, bench_dir, log=log)
     failed = []
     for env, method, seed in plan.runs():
-        if not any(run_done(plan, run_dir(d, env, method, seed)) for d in (bench_dir, storage_bench)):
+        if not any(run_done(plan, run_dir(d, env, method, seed), method) for d in (bench_dir, storage_bench)):
             failed.append(run_name(env, method, seed))
     if failed:
         lines = []
