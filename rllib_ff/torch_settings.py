@@ -5,10 +5,10 @@ and on a CPU build that seeding also calls ``torch.use_deterministic_algorithms(
 that mode on, torch by default fills the memory of every new uninitialised tensor
 (``torch.empty``, ``new_empty``, ``empty_like``) with NaN
 (``torch.utils.deterministic.fill_uninitialized_memory``), a debugging aid that makes a read of
-memory nobody wrote show up as NaN. Its cost is one extra pass over every new tensor: 7-8 % of a
-QMIX learner update on the 2-core reference machine (Spread MLP 97.8 against 90.0 ms, Tag MLP
-308.2 against 288.0 ms, interleaved in one process), most of it in the packed GRU's and the
-attention encoder's preallocated buffers, which are written before they are read.
+memory nobody wrote show up as NaN. Its cost is one extra pass over every new tensor, a few
+percent of a QMIX learner update (results/throughput/README.md, "Numbers behind design
+choices"), most of it in the packed GRU's and the attention encoder's preallocated buffers, which
+are written before they are read.
 
 :func:`skip_empty_tensor_fill` turns only that fill off; deterministic algorithms stay on, so
 seeded runs stay reproducible (the seeded-run tests check that two runs with one seed give the

@@ -74,10 +74,10 @@ DEFAULT_ITERATIONS = 3
 DEFAULT_EVAL_EPISODES = 5
 DEFAULT_SEED = 0
 DEFAULT_NUM_ENVS_PER_RUNNER = 4
-#: 0 = sample in the driver process (measured faster than one remote runner on 2 CPUs).
+#: 0 = sample in the driver process (on 2 CPUs faster than one remote runner).
 DEFAULT_NUM_ENV_RUNNERS = 0
 #: Env steps per training batch (agent steps are ~ that times the number of present agents).
-#: 4000 -> ~2.5 s per iteration on 2 CPUs (spread / tag, 4 envs, num_env_runners=0).
+#: 4000: an iteration of a few seconds on 2 CPUs (spread / tag, 4 envs, num_env_runners=0).
 DEFAULT_TRAIN_BATCH_SIZE = 4000
 DEFAULT_MINIBATCH_SIZE = 512
 DEFAULT_NUM_EPOCHS = 4

@@ -267,7 +267,7 @@ def _block_spans(rows: torch.Tensor, blocks: Sequence[tuple[int, int]]) -> Itera
 
 def _softmax_last(scores: torch.Tensor) -> torch.Tensor:
     """``torch.softmax(scores, -1)`` in place, for a short last axis (the rows of one agent-step),
-    where torch's kernel is ~3x slower than these vectorised ops; all 0 where every score is -inf
+    where torch's kernel is slower than these vectorised ops; all 0 where every score is -inf
     (an agent-step that attends no row, as the reference code's NaN-to-0), and for an empty axis."""
     if not scores.shape[-1]:
         return scores
@@ -364,7 +364,7 @@ class _AttendHiddenRows(torch.autograd.Function):
             if not (need_rows or need_first):
                 continue
             # Both uses of the hidden layers (scores and context) in one product, then relu's
-            # backward (threshold_backward: ~30x faster here than a masked_fill with a bool mask).
+            # backward (threshold_backward: much faster than a masked_fill with a bool mask).
             d_hidden = torch.bmm(w_d_scores.transpose(1, 2), d_context_u)
             d_hidden = torch.ops.aten.threshold_backward(d_hidden, hidden, 0.0).reshape(-1, hidden.shape[-1])
             if d_w is not None:
@@ -647,8 +647,8 @@ class _AttentionEncoder(nn.Module):
         p = prepared
         # Built [in + 1, K] contiguous, not as the transpose of a [K, in + 1] matrix: autograd gives
         # a weight gradient the layout of the weight, and as a transpose it is ``d_hidden^T @ rows``,
-        # a [K, rows] x [rows, in + 1] product that MKL runs ~13x slower than ``rows^T @ d_hidden``
-        # on an AVX2 CPU (measured 146 against 11 ms for 82,720 rows).
+        # a [K, rows] x [rows, in + 1] product that MKL runs many times slower than
+        # ``rows^T @ d_hidden`` (results/throughput/README.md, "Numbers behind design choices").
         w_first = torch.cat([self.fc1.weight.T, self.fc1.bias.unsqueeze(0)], dim=0)
         own_token = torch.relu(p.own @ w_first)
         x, weights = self._own_query_attention(own_token, p.rows, w_first, p)

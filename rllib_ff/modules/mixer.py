@@ -233,7 +233,7 @@ class QMixer(nn.Module):
 
         b1 = self.hyper_b1(state)  # [.., embed]
         # Per-step products of a few agents by embed (and embed by 1) as broadcast multiply-sums:
-        # einsum makes them batched GEMMs of one row each, ~2x slower forward and backward on CPU.
+        # einsum makes them batched GEMMs of one row each, slower forward and backward on CPU.
         hidden = nn.functional.elu((q.unsqueeze(-1) * w1).sum(-2) + b1)
         q_tot = (hidden * w_final).sum(-1) + self.V(state).squeeze(-1)
         return q_tot

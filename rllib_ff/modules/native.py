@@ -3,8 +3,7 @@
 :func:`attend_rows` returns the compiled ``csrc/attend_rows.cpp`` (single-query attention over
 ragged groups of token hidden layers, forward and backward; see that file), or None when it is
 turned off or cannot be built; :mod:`rllib_ff.modules.agent` then takes its pure-torch path, which
-computes the same values and gradients more slowly (Spread's attention update about 1.25x
-slower on a 2-core CPU).
+computes the same values and gradients more slowly (results/throughput/README.md, "Numbers behind design choices").
 
 - Built with ``torch.utils.cpp_extension.load`` (a C++17 compiler and ninja; ninja comes with the
   project's dependencies) into torch's extension cache (``$TORCH_EXTENSIONS_DIR``, default

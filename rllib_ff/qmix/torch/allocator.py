@@ -5,9 +5,9 @@ Every QMIX update allocates and frees the same large tensors again (Spread atten
 above its mmap threshold (128 KiB at start, raised automatically to at most 32 MiB) with fresh
 ``mmap`` pages and hands free memory at the top of its heap back to the OS above its trim
 threshold, so without this every update page-faults its working set in again and the kernel
-zero-fills each page: on the 2-core reference machine a Spread attention update spent about a
-fifth of its time there. :func:`keep_freed_memory` raises both thresholds to 1 GiB, so large
-blocks come from the heap and stay there between updates.
+zero-fills each page, a large part of a Spread attention update's time
+(results/throughput/README.md, "Numbers behind design choices"). :func:`keep_freed_memory`
+raises both thresholds to 1 GiB, so large blocks come from the heap and stay there between updates.
 
 Trade-off: the process keeps its peak heap (the memory of its largest update) instead of
 returning it between updates; the learner's peak memory is unchanged. It is a setting of the
