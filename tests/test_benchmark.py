@@ -32,7 +32,7 @@ from PIL import Image
 
 import rllib_ff.benchmark as bm
 import rllib_ff.benchmark.plots as bm_plots
-from rllib_ff.configs import METHODS
+from rllib_ff.configs import FF_EVAL_SUFFIX, METHODS
 from rllib_ff.experiment import CSV_FIELDS, EVAL_CSV, RUN_STATE, build_config, csv_fields, is_finished, run
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -626,12 +626,14 @@ def test_benchmark_end_to_end(tiny_benchmark: tuple[Path, Path], tmp_path: Path)
             assert im.format == "PNG" and im.size[0] > 300 and im.size[1] > 200
             im.load()
     results = pd.read_csv(bench / "results.csv")
-    assert set(results["domain"]) == set(mpev2.DOMAINS) and set(results["method"]) == {"qmix_mlp", "ff_mlp"}
-    assert len(results) == 2 * 2 * 3 * 3  # envs x methods x domains x episodes
+    # QMIX's checkpoint is also evaluated through FlickerFusion's view: the dropout-only row.
+    rows = ["qmix_mlp", "qmix_mlp" + FF_EVAL_SUFFIX, "ff_mlp"]
+    assert set(results["domain"]) == set(mpev2.DOMAINS) and set(results["method"]) == set(rows)
+    assert len(results) == 2 * 3 * 3 * 3  # envs x method rows x domains x episodes
     assert not results.duplicated(["env", "domain", "method", "seed", "episode"]).any()
     assert (results["env_steps"] >= 1000).all()
     table = bm.parse_markdown_table((bench / "table.md").read_text())
-    pd.testing.assert_frame_equal(table, expected_table(results, ["qmix_mlp", "ff_mlp"], ["spread", "tag"]))
+    pd.testing.assert_frame_equal(table, expected_table(results, rows, ["spread", "tag"]))
     # Periodic evaluation in every domain: the curves' raw data.
     for env, method, seed in plan.runs():
         ev = pd.read_csv(bm.run_dir(bench, env, method, seed) / EVAL_CSV)
