@@ -531,15 +531,15 @@ def attend_path(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch)
     path with one masked block (small batches, acting) or with the agent-steps sorted into blocks
     of equal attended-row counts (learner batches), here with blocks of at most 5 rows so that a
     count spans several blocks."""
-    from rllib_ff.modules import agent, native
+    from rllib_ff.modules import attention_rows, native
 
     if request.param == "native":
         require_native()
     else:
         monkeypatch.setattr(native, "ENABLED", False)
     if request.param == "sorted":
-        monkeypatch.setattr(agent, "ATTEND_MASKED_MAX", 0)
-        monkeypatch.setattr(agent, "ATTEND_ROWS", 5)
+        monkeypatch.setattr(attention_rows, "ATTEND_MASKED_MAX", 0)
+        monkeypatch.setattr(attention_rows, "ATTEND_ROWS", 5)
     return request.param
 
 
@@ -551,10 +551,10 @@ def test_attention_encoder_equals_its_plain_reference(imagined: bool, attend_pat
     parameter of the plain definition, both when the batch is one masked block and when it is
     sorted into blocks of equal row counts; also with REFIL's explicit attended rows (the own row
     left out, agent-steps that attend no row)."""
-    from rllib_ff.modules.agent import _AttentionEncoder
+    from rllib_ff.modules.encoders import AttentionEncoder
 
     torch.manual_seed(0)
-    enc = _AttentionEncoder(6, 5, 32, 16, 4)
+    enc = AttentionEncoder(6, 5, 32, 16, 4)
     ent = torch.randn(2, 3, 14, 6)
     mask = torch.rand(2, 3, 14) > 0.5
     mask[..., 12:] = False  # rows no query attends
@@ -584,7 +584,7 @@ def test_attention_encoder_equals_its_plain_reference(imagined: bool, attend_pat
 
 
 def _plain_attend_hidden_rows(rows, w_first, q, w_k2, w_v2, blocks, ignore):
-    """What :class:`_AttendHiddenRows` computes, written with plain differentiable ops."""
+    """What :class:`rllib_ff.modules.attention_rows.AttendHiddenRows` computes, written with plain differentiable ops."""
     values = []
     lo = p = 0
     for n, c in blocks:
@@ -606,7 +606,7 @@ def test_attend_hidden_rows_gradients(path: str) -> None:
     differentiable, each head's summing to 1 per agent-step, 0 on ignored rows; its values and
     gradients equal the plain ops', also when the rows need no gradient (the learner's rows are
     data)."""
-    from rllib_ff.modules import agent
+    from rllib_ff.modules import attention_rows
 
     torch.manual_seed(0)
     m, f, heads, d, k = 7, 3, 2, 3, 6
@@ -623,7 +623,7 @@ def test_attend_hidden_rows_gradients(path: str) -> None:
     ]
 
     def fused(*xs, keep_weights=False):
-        return agent._AttendHiddenRows.apply(*xs, blocks, ignore, keep_weights)
+        return attention_rows.AttendHiddenRows.apply(*xs, blocks, ignore, keep_weights)
 
     torch.autograd.gradcheck(lambda *xs: fused(*xs)[0], inputs)
     values, weights = fused(*inputs, keep_weights=True)
@@ -663,7 +663,7 @@ def test_attend_ragged_rows_native_kernel(threads: int) -> None:
     1 per head and agent-step; with 2 threads (several tasks, ``M`` > the kernel's grain of 64)
     the results are the same to the last bit as with 1. Bad input (start of the wrong length,
     decreasing, or past the rows; widths it is not compiled for) is refused with a message."""
-    from rllib_ff.modules import agent
+    from rllib_ff.modules import attention_rows
 
     kernel = require_native()
     old_threads = torch.get_num_threads()
@@ -677,7 +677,7 @@ def test_attend_ragged_rows_native_kernel(threads: int) -> None:
             torch.randn(*shape, dtype=torch.float64, requires_grad=True)
             for shape in ((int(start[-1]), f), (f, k), (heads, len(counts), k))
         ]
-        fn = agent._AttendRaggedRows.apply
+        fn = attention_rows.AttendRaggedRows.apply
         torch.autograd.gradcheck(lambda *xs: fn(*xs, start, kernel)[0], inputs)
 
         m = 300  # several of the kernel's tasks
@@ -719,18 +719,18 @@ def test_attend_ragged_rows_native_kernel(threads: int) -> None:
 def test_native_kernel_width_and_switch(monkeypatch: pytest.MonkeyPatch) -> None:
     """The encoder takes the native kernel for the widths and dtypes it is compiled for, on the CPU,
     and the pure-torch path otherwise (other widths and dtypes, a GPU) or when switched off."""
-    from rllib_ff.modules import agent, native
+    from rllib_ff.modules import attention_rows, native
 
     require_native()
     cpu = torch.device("cpu")
-    assert agent._native_kernel(128, torch.float32, cpu) is not None
-    assert agent._native_kernel(64, torch.float64, cpu) is not None
-    assert agent._native_kernel(48, torch.float32, cpu) is None  # 3 vectors: not compiled
-    assert agent._native_kernel(24, torch.float32, cpu) is None  # not whole vectors
-    assert agent._native_kernel(128, torch.float16, cpu) is None
-    assert agent._native_kernel(128, torch.float32, torch.device("meta")) is None  # not the CPU (a GPU)
+    assert attention_rows.native_kernel(128, torch.float32, cpu) is not None
+    assert attention_rows.native_kernel(64, torch.float64, cpu) is not None
+    assert attention_rows.native_kernel(48, torch.float32, cpu) is None  # 3 vectors: not compiled
+    assert attention_rows.native_kernel(24, torch.float32, cpu) is None  # not whole vectors
+    assert attention_rows.native_kernel(128, torch.float16, cpu) is None
+    assert attention_rows.native_kernel(128, torch.float32, torch.device("meta")) is None  # not the CPU (a GPU)
     monkeypatch.setattr(native, "ENABLED", False)
-    assert agent._native_kernel(128, torch.float32, cpu) is None
+    assert attention_rows.native_kernel(128, torch.float32, cpu) is None
 
 
 def test_native_stale_build_lock_is_removed(tmp_path: Any) -> None:
@@ -755,7 +755,7 @@ def test_native_build_failure_warns_and_falls_back(monkeypatch: pytest.MonkeyPat
     returns None, and the attention encoder still runs (its pure-torch path)."""
     from torch.utils import cpp_extension
 
-    from rllib_ff.modules import agent, native
+    from rllib_ff.modules import attention_rows, encoders, native
 
     def fail(**kwargs: Any) -> None:
         raise RuntimeError("no compiler here")
@@ -766,8 +766,8 @@ def test_native_build_failure_warns_and_falls_back(monkeypatch: pytest.MonkeyPat
     try:
         with pytest.warns(RuntimeWarning, match="no compiler here.*RLLIB_FF_NATIVE=0"):
             assert native.attend_rows() is None
-        assert agent._native_kernel(128, torch.float32, torch.device("cpu")) is None
-        enc = agent._AttentionEncoder(6, 5, 32, 16, 4)
+        assert attention_rows.native_kernel(128, torch.float32, torch.device("cpu")) is None
+        enc = encoders.AttentionEncoder(6, 5, 32, 16, 4)
         out = enc(torch.randn(3, 7, 6), torch.ones(3, 7, dtype=torch.bool), torch.zeros(3, 7, dtype=torch.int8))
         assert out.shape == (3, 16) and torch.isfinite(out).all()
     finally:
@@ -776,10 +776,10 @@ def test_native_build_failure_warns_and_falls_back(monkeypatch: pytest.MonkeyPat
 
 def test_ragged_layout_packs_attended_rows_in_order() -> None:
     """The native kernel's layout: every agent-step's attended rows, in order, and where each starts."""
-    from rllib_ff.modules import agent
+    from rllib_ff.modules import attention_rows
 
     attend = torch.tensor([[1, 0, 1, 0], [1, 1, 1, 1], [1, 0, 0, 0]], dtype=torch.bool)
-    flat, start = agent._ragged_layout(attend)
+    flat, start = attention_rows.ragged_layout(attend)
     assert flat.tolist() == [0, 2, 4, 5, 6, 7, 8]
     assert start.tolist() == [0, 2, 6, 7]
 
@@ -788,19 +788,19 @@ def test_attend_layout_packs_attended_rows_in_blocks_of_equal_counts(monkeypatch
     """Large batches: agent-steps sorted by attended-row count, only attended rows packed, agent-step
     after agent-step, blocks of one count each and at most ATTEND_ROWS rows (one agent-step when
     it has more); small batches: one masked block of the rows any agent-step attends, in order."""
-    from rllib_ff.modules import agent
+    from rllib_ff.modules import attention_rows
 
-    monkeypatch.setattr(agent, "ATTEND_MASKED_MAX", 3)
-    monkeypatch.setattr(agent, "ATTEND_ROWS", 4)
+    monkeypatch.setattr(attention_rows, "ATTEND_MASKED_MAX", 3)
+    monkeypatch.setattr(attention_rows, "ATTEND_ROWS", 4)
     attend = torch.tensor(
         [[1, 0, 1, 0, 0], [1, 1, 1, 0, 0], [1, 0, 0, 0, 0], [1, 0, 1, 0, 0], [1, 1, 1, 1, 1]], dtype=torch.bool
     )
-    order, flat, blocks, ignore = agent._attend_layout(attend)
+    order, flat, blocks, ignore = attention_rows.attend_layout(attend)
     assert ignore is None
     assert order.tolist() == [2, 0, 3, 1, 4]
     assert blocks == [(1, 1), (2, 2), (1, 3), (1, 5)]
     assert flat.tolist() == [10, 0, 2, 15, 17, 5, 6, 7, 20, 21, 22, 23, 24]
-    order, flat, blocks, ignore = agent._attend_layout(attend[:3])
+    order, flat, blocks, ignore = attention_rows.attend_layout(attend[:3])
     assert order is None and blocks == [(3, 3)]
     assert flat.tolist() == [0, 1, 2, 5, 6, 7, 10, 11, 12]
     assert ignore.tolist() == [[False, True, False], [False, False, False], [False, True, True]]

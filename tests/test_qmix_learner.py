@@ -610,12 +610,12 @@ def loss_and_grads(learner, batch: dict[str, np.ndarray]) -> tuple[float, dict[A
 def test_native_attention_update_equals_torch_path(dims, monkeypatch: pytest.MonkeyPatch) -> None:
     """One attention update on a fixed batch gives the same loss and gradients (1e-5) with the
     native kernel (rllib_ff.modules.native) as with the pure-torch path it replaces."""
-    from rllib_ff.modules import agent, native
+    from rllib_ff.modules import attention_rows, native
 
     if not native.ENABLED:
         pytest.skip(f"{native.ENV_VAR}=0: the native kernel is off")
     learner = make_learner(backbone="attention", rnn_input_dim=16, rnn_hidden_dim=16, attn_embed_dim=32, n_heads=4)
-    assert agent._native_kernel(32, torch.float32, torch.device("cpu")) is not None, "the kernel did not build"
+    assert attention_rows.native_kernel(32, torch.float32, torch.device("cpu")) is not None, "the kernel did not build"
     long = make_episode(dims, presence(dims, 6, {0: (0, 6), 1: (2, 6), 2: (0, 3), 3: (5, 6)}), seed=21)
     short = make_episode(dims, presence(dims, 3, {0: (0, 3), 4: (1, 3), 2: (0, 0)}), terminated=True, seed=22)
     batch = stack_episodes([long, short, long])

@@ -35,33 +35,11 @@ are ignored.
 
 Networks
 --------
-- ``mlp``: ``x = concat(first mlp_rows[l] rows of every block l (rows with entity_mask == 0
-  zeroed), flattened, last_action) -> Linear(rnn_input_dim) -> ReLU -> GRUCell(rnn_hidden_dim) ->
-  Linear(A)``.
-- ``attention`` (the reference code's ``EntityAttentionRNNAgent``, ``flickerfusion305/FlickerFusion``
-  ``src/modules/agents/entity_rnn_agent.py`` with ``src/modules/layers/attention.py``): per row,
-  ``token = ReLU(fc1(row ++ one_hot(entity_last_action)))`` (``fc1: Linear(F + A, attn_embed_dim)``;
-  an agent row carries that agent's previous action, every other row zeros, so an agent sees its
-  teammates' last actions); one multi-head attention layer (``n_heads``) in which the own row's
-  token (row 0) is the only query: ``[q; k; v] = in_trans(token)`` (one bias-free Linear to
-  ``3 attn_embed_dim``), per head ``softmax(q . k / sqrt(d))`` over the attended rows (rows with
-  ``entity_mask == 0`` get no weight; row 0 always counts), ``out_trans`` (Linear with bias) of the
-  heads' weighted values; then ``ReLU(fc2(attention output)) -> GRUCell(rnn_hidden_dim) ->
-  Linear(A)`` (``fc2: Linear(attn_embed_dim, rnn_input_dim)``; ``last_action`` is not read: the own
-  row carries it). No parameter depends on ``E``, so one module runs with any number of entities.
-  Computed so that, per row, only the token is evaluated and only for the rows the agent-step
-  attends: the key projection is folded into the query, the value projection applied after the
-  weighted sum of tokens, and (for learner batches) ``out_trans`` folded into ``fc2`` (exact up to
-  float rounding; see ``_AttentionEncoder._own_query_attention``); and the rows' tokens are made,
-  used and dropped, never stored: the backward makes them again (on a 2-core CPU the update is
-  bound by memory traffic, not arithmetic). That per-row part runs in a native C++ kernel
-  (``csrc/attend_rows.cpp``, compiled on first use by :mod:`rllib_ff.modules.native`) on each
-  agent-step's attended rows, one agent-step at a time (``_AttendRaggedRows``). Without the kernel
-  (no compiler, ``RLLIB_FF_NATIVE=0``, a GPU, or widths it is not compiled for: ``attn_embed_dim``
-  not 16, 32, 64, 128 or 256) the same values and gradients come from torch ops: learner batches
-  are sorted by their agent-steps' number of attended rows, so that every block of
-  ``_AttendHiddenRows`` holds agent-steps of one count and no ignored row (``_attend_layout``),
-  and acting batches are one masked block.
+The encoders in front of the GRU are defined in :mod:`rllib_ff.modules.encoders` (``mlp``: the
+first ``mlp_rows[l]`` rows of every block flattened with ``last_action``; ``attention``: the
+reference code's entity attention, one query per agent); every backbone ends in
+``GRUCell(rnn_hidden_dim) -> Linear(A)``. How the attention rows are computed fast (folded
+projections, a native kernel) is :mod:`rllib_ff.modules.attention_rows`.
 
 Batches
 -------
@@ -120,9 +98,8 @@ modules and from ``get_state(inference_only=True)`` (``InferenceOnlyAPI``).
 
 from __future__ import annotations
 
-import math
-from collections.abc import Iterator, Mapping, Sequence
-from typing import Any, NamedTuple
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import gymnasium as gym
 import torch
@@ -135,8 +112,8 @@ from ray.rllib.utils.annotations import override
 from ray.rllib.utils.typing import NetworkType
 from torch import nn
 
-import rllib_ff.modules.native as native
 from rllib_ff.contract import Keys, check_n_train
+from rllib_ff.modules.encoders import ATTEND, AttentionEncoder, MLPEncoder, imagined_masks
 from rllib_ff.modules.packed_gru import packed_gru, packed_gru_with_frozen
 
 __all__ = [
@@ -148,7 +125,6 @@ __all__ = [
     "QF_TARGET_PREDS",
     "RESETS",
     "QMIXAgentModule",
-    "attend_queries",
     "imagined_masks",
 ]
 
@@ -161,8 +137,6 @@ QF_TARGET_PREDS = "qf_target_preds"
 #: Keys of :meth:`QMIXAgentModule.compute_q_values_imagined_packed`: REFIL's in-group / out-group Q-values.
 QF_PREDS_IN = "qf_preds_in_group"
 QF_PREDS_OUT = "qf_preds_out_group"
-#: Internal obs key of the attention encoder: the rows each agent-step attends (REFIL's imagined views).
-ATTEND = "_attend"
 #: Allowed ``model_config["backbone"]`` values.
 BACKBONES = ("mlp", "attention")
 
@@ -196,510 +170,6 @@ def _positive_int(cfg: Mapping[str, Any], key: str, default: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
         raise ValueError(f"model_config[{key!r}] must be an int > 0, got {value!r}")
     return value
-
-
-def imagined_masks(entity_mask: torch.Tensor, in_group: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """REFIL's two imagined views of ``entity_mask [.., E]``: ``(in-group, out-group)`` bool masks of
-    the rows each view attends.
-
-    ``in_group [.., E]`` bool: the row's entity and the agent both belong to the same one of the two
-    random groups (:func:`rllib_ff.qmix.refil.refil_inputs`; an entity absent at the episode's first
-    step belongs to neither). The in-group view attends the present rows with ``in_group``, the
-    out-group view every other present row; so, as in the reference code
-    (``ImagineEntityAttentionRNNAgent``), the own row is in the in-group view and not in the
-    out-group view, an entity of neither group is seen only out of group, and an agent of neither
-    group attends nothing in its in-group view and every present row (itself included) in its
-    out-group view.
-    """
-    present = entity_mask != 0
-    in_group = in_group.bool()
-    return present & in_group, present & ~in_group
-
-
-class _MLPEncoder(nn.Module):
-    """Flattened first-``n_train`` rows per block ++ last action -> Linear -> ReLU."""
-
-    def __init__(self, rows: Sequence[int], n_features: int, n_actions: int, out_dim: int) -> None:
-        super().__init__()
-        # Non-persistent: an index, not a weight (never synced, never checkpointed).
-        self.register_buffer("rows", torch.as_tensor(list(rows), dtype=torch.long), persistent=False)
-        self.fc = nn.Linear(len(rows) * n_features + n_actions, out_dim)
-
-    @staticmethod
-    def inputs(obs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
-        """``(entities, mask, last_action)`` of an obs dict, as :meth:`forward` takes them."""
-        return obs[Keys.ENTITIES].float(), obs[Keys.ENTITY_MASK] != 0, obs[Keys.LAST_ACTION].float()
-
-    def forward(self, entities: torch.Tensor, mask: torch.Tensor, last_action: torch.Tensor) -> torch.Tensor:
-        return self.encode(self.prepare(entities, mask, last_action))
-
-    def prepare(self, entities: torch.Tensor, mask: torch.Tensor, last_action: torch.Tensor) -> torch.Tensor:
-        """The weight-free part: the Linear's input (the same for the live and the target network)."""
-        rows = entities.index_select(-2, self.rows) * mask.index_select(-1, self.rows).unsqueeze(-1)
-        return torch.cat([rows.flatten(-2), last_action], dim=-1)
-
-    def encode(self, prepared: torch.Tensor) -> torch.Tensor:
-        """The weighted part, on :meth:`prepare`'s output."""
-        return torch.relu(self.fc(prepared))
-
-
-#: Hidden-layer rows per block of :class:`_AttendHiddenRows` (x 128 wide: 1 MiB of float32 hidden
-#: layers per block, which stay in cache between the ops that read them).
-ATTEND_ROWS = 2048
-#: Batches of at most this many agent-steps are attended in one block with a mask, and their query
-#: and fc layers are applied one by one instead of folded (acting: a few agents per step, where
-#: sorting them into equal-count blocks, or folding weights, would cost more than it saves).
-ATTEND_MASKED_MAX = 256
-
-
-def _inverse(order: torch.Tensor) -> torch.Tensor:
-    """The inverse of the permutation ``order``."""
-    return torch.empty_like(order).scatter_(0, order, torch.arange(len(order), device=order.device))
-
-
-def _block_spans(rows: torch.Tensor, blocks: Sequence[tuple[int, int]]) -> Iterator[tuple[int, int, torch.Tensor]]:
-    """``(first agent-step, n, rows [n, c, F])`` of every block ``(n, c)`` of packed ``rows [P, F]``."""
-    lo = p = 0
-    for n, c in blocks:
-        yield lo, n, rows[p : p + n * c].view(n, c, rows.shape[-1])
-        lo, p = lo + n, p + n * c
-
-
-def _softmax_last(scores: torch.Tensor) -> torch.Tensor:
-    """``torch.softmax(scores, -1)`` in place, for a short last axis (the rows of one agent-step),
-    where torch's kernel is slower than these vectorised ops; all 0 where every score is -inf
-    (an agent-step that attends no row, as the reference code's NaN-to-0), and for an empty axis."""
-    if not scores.shape[-1]:
-        return scores
-    high = scores.amax(-1, keepdim=True).clamp_(min=torch.finfo(scores.dtype).min)
-    scores = scores.sub_(high).exp_()
-    return scores.div_(scores.sum(-1, keepdim=True).clamp_(min=torch.finfo(scores.dtype).tiny))
-
-
-class _AttendHiddenRows(torch.autograd.Function):
-    """Single-query attention over the rows' token hidden layers with folded key and value
-    projections, blockwise, storing nothing row-sized or hidden-wide:
-
-    ``hidden = relu(rows @ w_first)``, ``u = q W_k2`` (per head), ``weights = softmax(u .
-    hidden^T)`` over the agent-step's rows, ``values = (weights @ hidden) W_v2^T`` (per head).
-
-    ``rows [P, F]`` are the attended rows of all agent-steps, packed: block after block, each block
-    ``(n, c)`` holding ``n`` agent-steps of ``c`` rows each (``n * c`` rows, agent-step after
-    agent-step; ``M`` = the blocks' ``n`` summed); ``w_first [F, K]``; ``q [M, heads, d]`` the
-    agent-steps' queries in the same order; ``w_k2, w_v2 [heads, d, K]`` (the score scale folded
-    into ``w_k2``); ``ignore [M, c]`` bool (one block only) marks rows that get no weight, None when
-    every row counts. Returns ``(values [M, heads, d], weights)``: with ``keep_weights``
-    ``weights [P, heads]``, each packed row's weight per head (for analysis: not differentiable),
-    else empty.
-
-    The same values and gradients as autograd through the plain ops. Each block's ``[n, c, K]``
-    hidden layers and ``[n, heads, K]`` folded queries and contexts are made, used and dropped while
-    in cache (blocks of about :data:`ATTEND_ROWS` rows), and the backward makes them again (small
-    GEMMs) instead of reading stored ones back from memory: on a 2-core CPU the update is bound by
-    memory traffic over those tensors, not by arithmetic. The backward pairs its products so that
-    each runs once per block: ``[d_context | u]`` from ``[d_values | q]`` and ``[W_v2 | W_k2]``,
-    ``[context | d_u]`` from ``[weights | d_scores]`` and the hidden layers, the hidden layers'
-    gradient from both pairs, and ``[d_W_v2 | d_W_k2]`` from the first pair's inputs and the second.
-    """
-
-    @staticmethod
-    def forward(
-        ctx: Any,
-        rows: torch.Tensor,
-        w_first: torch.Tensor,
-        q: torch.Tensor,
-        w_k2: torch.Tensor,
-        w_v2: torch.Tensor,
-        blocks: Sequence[tuple[int, int]],
-        ignore: torch.Tensor | None,
-        keep_weights: bool,
-    ) -> Any:
-        q_heads = q.transpose(0, 1)  # [heads, M, d]: per-head products are plain batched GEMMs
-        w_v2_t = w_v2.transpose(1, 2)
-        values, weights = [], []
-        for lo, n, r in _block_spans(rows, blocks):
-            hidden = (r @ w_first).relu_()
-            u = torch.bmm(q_heads[:, lo : lo + n], w_k2).transpose(0, 1)  # [n, heads, K]
-            scores = torch.bmm(u, hidden.transpose(1, 2))
-            if ignore is not None:
-                scores.masked_fill_(ignore[:, None, :], float("-inf"))
-            weights.append(_softmax_last(scores))
-            context = torch.bmm(weights[-1], hidden).transpose(0, 1)  # [heads, n, K]
-            values.append(torch.bmm(context, w_v2_t).transpose(0, 1))
-        values = torch.cat(values) if values else q.new_zeros(q.shape[0], *w_v2.shape[:2])
-        ctx.save_for_backward(rows, w_first, q, w_k2, w_v2)
-        ctx.blocks, ctx.weights = blocks, weights
-        if keep_weights and weights:
-            flat = torch.cat([w.transpose(1, 2).reshape(-1, w.shape[1]) for w in weights])
-        else:
-            flat = q.new_zeros(0)
-        ctx.mark_non_differentiable(flat)
-        return values, flat
-
-    @staticmethod
-    def backward(ctx: Any, d_values: torch.Tensor, _d_weights: Any) -> Any:
-        rows, w_first, q, w_k2, w_v2 = ctx.saved_tensors
-        need_rows, need_first, need_q, need_k2, need_v2 = ctx.needs_input_grad[:5]
-        heads = w_v2.shape[0]
-        pair_in = torch.cat([d_values.transpose(0, 1), q.transpose(0, 1)])  # [2 heads, M, d]
-        w_vk = torch.cat([w_v2, w_k2])  # [2 heads, d, K]
-        w_k2_t = w_k2.transpose(1, 2)
-        d_rows: list[torch.Tensor] = []
-        d_q: list[torch.Tensor] = []
-        d_w = torch.zeros_like(w_first) if need_first else None
-        d_vk = torch.zeros_like(w_vk) if need_k2 or need_v2 else None
-        for (lo, n, r), w in zip(_block_spans(rows, ctx.blocks), ctx.weights, strict=True):
-            x = pair_in[:, lo : lo + n]
-            hidden = (r @ w_first).relu_()
-            d_context_u = torch.bmm(x, w_vk).transpose(0, 1)  # [n, 2 heads, K]: d_context | u
-            d_weights = torch.bmm(d_context_u[:, :heads], hidden.transpose(1, 2))
-            d_scores = w * (d_weights - (d_weights * w).sum(-1, keepdim=True))  # softmax backward
-            w_d_scores = torch.cat([w, d_scores], 1)  # [n, 2 heads, c]
-            if d_vk is not None or need_q:
-                context_d_u = torch.bmm(w_d_scores, hidden)  # [n, 2 heads, K]: context | d_u
-                if d_vk is not None:
-                    d_vk.baddbmm_(x.transpose(1, 2), context_d_u.transpose(0, 1))
-                if need_q:
-                    d_q.append(torch.bmm(context_d_u[:, heads:].transpose(0, 1), w_k2_t).transpose(0, 1))
-            if not (need_rows or need_first):
-                continue
-            # Both uses of the hidden layers (scores and context) in one product, then relu's
-            # backward (threshold_backward: much faster than a masked_fill with a bool mask).
-            d_hidden = torch.bmm(w_d_scores.transpose(1, 2), d_context_u)
-            d_hidden = torch.ops.aten.threshold_backward(d_hidden, hidden, 0.0).reshape(-1, hidden.shape[-1])
-            if d_w is not None:
-                d_w.addmm_(r.reshape(-1, r.shape[-1]).T, d_hidden)
-            if need_rows:
-                d_rows.append(d_hidden @ w_first.T)
-        return (
-            (torch.cat(d_rows) if d_rows else torch.zeros_like(rows)) if need_rows else None,
-            d_w,
-            (torch.cat(d_q) if d_q else torch.zeros_like(q)) if need_q else None,
-            d_vk[heads:] if need_k2 else None,
-            d_vk[:heads] if need_v2 else None,
-            None,
-            None,
-            None,
-        )
-
-
-#: Widths (in vectors of 64 bytes) the native kernel is compiled for; see :func:`_native_kernel`.
-NATIVE_WIDTHS = (1, 2, 4, 8, 16)
-
-
-def _native_kernel(embed_dim: int, dtype: torch.dtype, device: torch.device) -> Any | None:
-    """The native attention kernel (:mod:`rllib_ff.modules.native`) if it is on, built, and compiled
-    for this width, dtype and device (the CPU; float32: ``embed_dim`` in 16, 32, 64, 128, 256;
-    float64: half those), else None (the pure-torch path, e.g. on a GPU learner)."""
-    if device.type != "cpu" or dtype not in (torch.float32, torch.float64):
-        return None
-    lanes = 64 // torch.empty((), dtype=dtype).element_size()
-    if embed_dim % lanes or embed_dim // lanes not in NATIVE_WIDTHS:
-        return None
-    return native.attend_rows()
-
-
-class _AttendRaggedRows(torch.autograd.Function):
-    """:class:`_AttendHiddenRows`' single-query attention over hidden layers, in the native kernel
-    (``rllib_ff/modules/csrc/attend_rows.cpp``), on ragged groups: agent-step ``i`` owns the packed
-    rows ``start[i] : start[i + 1]`` of ``rows [P, F]`` (``start [M + 1]`` int64, non-decreasing),
-    ``kernel`` the built :mod:`rllib_ff.modules.native` kernel. With the folded per-head queries
-    ``u [heads, M, K]`` and ``w_first [F, K]``: ``hidden = relu(rows @ w_first)``, ``weights =
-    softmax(u . hidden)`` over the agent-step's rows, ``context = weights @ hidden``. Returns
-    ``(context [heads, M, K], weights [P, heads])`` (weights not differentiable). The kernel makes
-    each agent-step's hidden layers in cache and drops them; the backward makes them again."""
-
-    @staticmethod
-    def forward(
-        ctx: Any, rows: torch.Tensor, w_first: torch.Tensor, u: torch.Tensor, start: torch.Tensor, kernel: Any
-    ) -> Any:
-        context, weights = kernel.forward(rows, w_first, u, start)
-        ctx.save_for_backward(rows, w_first, u, start, weights)
-        ctx.kernel = kernel
-        ctx.mark_non_differentiable(weights)
-        return context, weights
-
-    @staticmethod
-    def backward(ctx: Any, d_context: torch.Tensor, _d_weights: Any) -> Any:
-        rows, w_first, u, start, weights = ctx.saved_tensors
-        need_rows = ctx.needs_input_grad[0]
-        d_u, d_w, d_rows = ctx.kernel.backward(rows, w_first, u, start, weights, d_context.contiguous(), need_rows)
-        return d_rows if need_rows else None, d_w, d_u, None, None
-
-
-def _ragged_layout(attend: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The native kernel's layout of ``attend [M, E]`` bool: ``(flat, start)``, ``flat``
-    indexing the ``M * E`` rows of the attended rows, agent-step after agent-step in order;
-    agent-step ``i`` owns ``flat[start[i] : start[i + 1]]``."""
-    m, e = attend.shape
-    count = attend.sum(1)
-    step, row = torch.nonzero(attend, as_tuple=True)
-    start = torch.zeros(m + 1, dtype=torch.long, device=attend.device)
-    torch.cumsum(count, 0, out=start[1:])
-    return step * e + row, start
-
-
-def _attend_layout(
-    attend: torch.Tensor,
-) -> tuple[torch.Tensor | None, torch.Tensor, list[tuple[int, int]], torch.Tensor | None]:
-    """How :class:`_AttendHiddenRows` walks the rows of a batch, ``attend [M, E]`` bool (the rows
-    each agent-step attends): ``(order, flat, blocks, ignore)``, ``flat`` indexing the ``M * E``
-    rows in packed order.
-
-    Large batches are sorted by their number of attended rows (stable; ``order [M]``: agent-step
-    at each sorted position) and packed without the other rows, agent-step after agent-step, in
-    blocks of equal counts: every row of a block is attended, so no work is spent on ignored rows
-    and no mask is needed (``ignore`` None). Small batches (:data:`ATTEND_MASKED_MAX` agent-steps
-    or fewer) keep their order (``order`` None) and the rows any of them attends (at least row 0),
-    in one block with ``ignore [M, rows]``.
-    """
-    m, e = attend.shape
-    if m <= ATTEND_MASKED_MAX:
-        keep = attend.any(0)
-        keep[0] = True
-        cols = torch.nonzero(keep).squeeze(1)
-        flat = (torch.arange(m, device=attend.device)[:, None] * e + cols).reshape(-1)
-        return None, flat, [(m, len(cols))], ~attend.index_select(1, cols)
-    count = attend.sum(1)
-    order = torch.argsort(count, stable=True)
-    step, row = torch.nonzero(attend.index_select(0, order), as_tuple=True)
-    blocks = []
-    for c, n in enumerate(torch.bincount(count, minlength=e + 1).tolist()):
-        per_block = max(1, ATTEND_ROWS // max(c, 1))
-        blocks += [(min(per_block, n - lo), c) for lo in range(0, n, per_block)]
-    return order, order.index_select(0, step) * e + row, blocks, None
-
-
-def attend_queries(
-    rows: torch.Tensor,
-    n: int,
-    attend: torch.Tensor,
-    w_first: torch.Tensor,
-    q: torch.Tensor,
-    w_k2: torch.Tensor,
-    w_v2: torch.Tensor,
-    *,
-    sum_over: torch.Tensor | None = None,
-) -> torch.Tensor:
-    """Single-query attention of ``Q = S n`` queries over token rows, through the attention encoder's
-    per-row machinery (the native kernel, else :class:`_AttendHiddenRows`), for the attention
-    mixer's hypernetworks (:class:`rllib_ff.modules.mixer.AttentionHyperNet`).
-
-    ``rows [S, R, D + 1]`` (the inputs of ``S`` steps, with the bias column), query ``i`` belongs to
-    step ``i // n`` and attends its rows ``attend[i] [R]`` (none: values 0); ``w_first [D + 1, K]``
-    makes the tokens ``relu(rows @ w_first)``; ``q [Q, heads, d]``; ``w_k2, w_v2 [heads, d, K]`` (the
-    score scale folded into ``w_k2``). Returns the per-head values ``W_v,h sum_j w_hj token_j``,
-    ``[Q, heads, d]``; with ``sum_over [S, n]`` bool, each step's sum of the values of the queries
-    it marks, ``[S, heads, d]`` (the value projection then applied once per step).
-    """
-    n_steps, r = rows.shape[:2]
-    if attend.shape != (n_steps * n, r):
-        raise ValueError(f"attend must be [{n_steps * n}, {r}], got {tuple(attend.shape)}")
-    kernel = _native_kernel(w_first.shape[1], rows.dtype, rows.device)
-    if kernel is not None:
-        order, blocks, ignore = None, [], None
-        flat, start = _ragged_layout(attend)
-    else:
-        order, flat, blocks, ignore = _attend_layout(attend)
-    # flat indexes the [Q, R] (query, row) pairs; the row's input is row (flat % R) of its query's step.
-    src = torch.div(flat, r * n, rounding_mode="floor") * r + flat % r
-    packed = rows.reshape(-1, rows.shape[-1]).index_select(0, src)
-    if kernel is not None:
-        u = torch.bmm(q.transpose(0, 1).contiguous(), w_k2)  # [heads, Q, K]
-        context, _ = _AttendRaggedRows.apply(packed, w_first, u, start, kernel)
-        if sum_over is not None:
-            keep = sum_over.to(context.dtype).view(1, n_steps, n, 1)
-            context = (context.view(-1, n_steps, n, context.shape[-1]) * keep).sum(2)  # [heads, S, K]
-        return torch.bmm(context, w_v2.transpose(1, 2)).transpose(0, 1)
-    queries = q if order is None else q.index_select(0, order)
-    values, _ = _AttendHiddenRows.apply(packed, w_first, queries, w_k2, w_v2, blocks, ignore, False)
-    values = values if order is None else values.index_select(0, _inverse(order))
-    if sum_over is not None:
-        values = (values.view(n_steps, n, *values.shape[1:]) * sum_over.to(values.dtype).view(n_steps, n, 1, 1)).sum(1)
-    return values
-
-
-class _AttendInputs(NamedTuple):
-    """:meth:`_AttentionEncoder.prepare`'s output: ``lead`` batch axes, ``e`` rows per agent-step,
-    ``n_rows = M * e``; the rows' layout: with the native ``kernel``, :func:`_ragged_layout`'s
-    ``flat, start`` (``inverse`` None, ``blocks`` empty, ``ignore`` None), else (``kernel`` and
-    ``start`` None) the inverse of :func:`_attend_layout`'s ``order`` (None when it keeps the
-    order) and its ``flat, blocks, ignore``; the packed attended rows ``[P, F + A + 1]`` and own
-    rows ``[M, F + A + 1]`` (features, last-action one-hot, the bias column), in the layout's
-    order."""
-
-    lead: torch.Size
-    e: int
-    n_rows: int
-    inverse: torch.Tensor | None
-    flat: torch.Tensor
-    blocks: list[tuple[int, int]]
-    ignore: torch.Tensor | None
-    kernel: Any | None
-    start: torch.Tensor | None
-    rows: torch.Tensor
-    own: torch.Tensor
-
-
-def _row_action_one_hot(row_actions: torch.Tensor, n_actions: int, dtype: torch.dtype) -> torch.Tensor:
-    """``[..., A]`` one-hot of ``row_actions [...]`` (``entity_last_action``); zeros where it is
-    negative (no previous action)."""
-    return (row_actions.long().unsqueeze(-1) == torch.arange(n_actions, device=row_actions.device)).to(dtype)
-
-
-class _AttentionEncoder(nn.Module):
-    """The reference code's ``EntityAttentionRNNAgent`` up to the GRU (see the module docstring):
-    ``fc1`` token per row, one multi-head attention layer queried by the own row's token, ``fc2``."""
-
-    def __init__(self, n_features: int, n_actions: int, embed_dim: int, out_dim: int, n_heads: int) -> None:
-        super().__init__()
-        if embed_dim % n_heads:
-            raise ValueError(f"embed_dim ({embed_dim}) must be divisible by n_heads ({n_heads})")
-        self.n_actions = n_actions
-        self.n_heads = n_heads
-        self.embed_dim = embed_dim
-        #: Token of a row: ``relu(fc1(features ++ one_hot(entity_last_action)))``.
-        self.fc1 = nn.Linear(n_features + n_actions, embed_dim)
-        #: Query, key and value projections in one bias-free Linear (``[W_q; W_k; W_v]``).
-        self.in_trans = nn.Linear(embed_dim, 3 * embed_dim, bias=False)
-        self.out_trans = nn.Linear(embed_dim, embed_dim)
-        self.fc2 = nn.Linear(embed_dim, out_dim)
-
-    #: When True, :meth:`forward` keeps the attention weights of its last call in :attr:`weights`
-    #: (for analysis: the same forward pass, nothing recomputed).
-    record_weights: bool = False
-    #: ``[*lead, n_heads, E]`` weights of the last recorded forward (0 on unattended rows), or None.
-    weights: torch.Tensor | None = None
-
-    @staticmethod
-    def inputs(obs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor | None, ...]:
-        """``(entities, mask, entity_last_action, attend)`` of an obs dict, as :meth:`forward` takes
-        them (``attend``: REFIL's imagined views only, else None)."""
-        return obs[Keys.ENTITIES].float(), obs[Keys.ENTITY_MASK] != 0, obs[Keys.ENTITY_LAST_ACTION], obs.get(ATTEND)
-
-    def forward(
-        self,
-        entities: torch.Tensor,
-        mask: torch.Tensor,
-        row_actions: torch.Tensor,
-        attend: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        return self.encode(self.prepare(entities, mask, row_actions, attend))
-
-    def prepare(
-        self,
-        entities: torch.Tensor,
-        mask: torch.Tensor,
-        row_actions: torch.Tensor,
-        attend: torch.Tensor | None = None,
-    ) -> _AttendInputs:
-        """The weight-free part (the same for the live and the target network): which rows each
-        agent-step attends, their layout, and the packed row and own-row inputs.
-
-        ``attend [.., E]`` bool (REFIL's imagined views): the rows that are keys, the own row
-        included only where set (an agent-step may attend no row: its attention output is then
-        ``out_trans``'s bias, as the reference's all-masked softmax turned to 0); default: the
-        present rows and always the own row.
-        """
-        lead, (e, f) = entities.shape[:-2], entities.shape[-2:]
-        ent, msk = entities.reshape(-1, e, f), mask.reshape(-1, e)
-        if attend is None:
-            attend = msk.clone()
-            # The own row always counts as present (also guards all-padding learner rows against NaN).
-            attend[:, 0] = True
-        else:
-            attend = attend.reshape(-1, e) & msk
-        # Only the rows an agent-step attends are encoded (in-domain MPEv2 Spread: 6 of 14 on
-        # average), packed: ragged for the native kernel, else as _attend_layout says.
-        start = None
-        kernel = _native_kernel(self.embed_dim, ent.dtype, ent.device)
-        if kernel is not None:
-            order, blocks, ignore = None, [], None
-            flat, start = _ragged_layout(attend)
-        else:
-            order, flat, blocks, ignore = _attend_layout(attend)
-
-        # Per row: features ++ one-hot of the row agent's last action (zero rows where absent: a
-        # fill, not a product, so junk, even inf/nan, in padding never leaks through) ++ a
-        # constant-1 column that carries fc1's bias inside its matmul (no bias copy into, and no
-        # bias-gradient sum over, the [rows, K] output).
-        def table(features: torch.Tensor, actions: torch.Tensor, absent: torch.Tensor) -> torch.Tensor:
-            one_hot = _row_action_one_hot(actions, self.n_actions, features.dtype)
-            x = torch.cat([features, one_hot], dim=-1).masked_fill_(absent.unsqueeze(-1), 0.0)
-            return torch.cat([x, x.new_ones(x.shape[0], 1)], dim=-1)
-
-        acts = row_actions.reshape(-1, e)
-        rows = table(
-            ent.reshape(-1, f).index_select(0, flat),
-            acts.reshape(-1).index_select(0, flat),
-            ~msk.reshape(-1).index_select(0, flat),
-        )
-        own = table(ent[:, 0], acts[:, 0], ~msk[:, 0])
-        if order is not None:
-            # Everything per agent-step is computed in the rows' (sorted) order, from the narrow
-            # inputs; only the output is put back.
-            own = own.index_select(0, order)
-        inverse = None if order is None else _inverse(order)
-        return _AttendInputs(lead, e, attend.numel(), inverse, flat, blocks, ignore, kernel, start, rows, own)
-
-    def encode(self, prepared: _AttendInputs) -> torch.Tensor:
-        """The weighted part, on :meth:`prepare`'s output."""
-        p = prepared
-        # Built [in + 1, K] contiguous, not as the transpose of a [K, in + 1] matrix: autograd gives
-        # a weight gradient the layout of the weight, and as a transpose it is ``d_hidden^T @ rows``,
-        # a [K, rows] x [rows, in + 1] product that MKL runs many times slower than
-        # ``rows^T @ d_hidden`` (results/throughput/README.md, "Numbers behind design choices").
-        w_first = torch.cat([self.fc1.weight.T, self.fc1.bias.unsqueeze(0)], dim=0)
-        own_token = torch.relu(p.own @ w_first)
-        x, weights = self._own_query_attention(own_token, p.rows, w_first, p)
-        if p.inverse is not None:
-            x = x.index_select(0, p.inverse)
-        if self.record_weights:
-            per_row = weights.new_zeros(p.n_rows, weights.shape[-1]).index_copy_(0, p.flat, weights.detach())
-            self.weights = per_row.view(*p.lead, p.e, -1).transpose(-1, -2)  # [*lead, heads, E]
-        return x.reshape(*p.lead, -1)
-
-    def _own_query_attention(
-        self, own_token: torch.Tensor, rows: torch.Tensor, w_first: torch.Tensor, layout: _AttendInputs
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``relu(fc2(out_trans(attention)))`` for the single query ``W_q own_token`` (``own_token [M,
-        K]``) over the tokens ``relu(rows @ w_first)`` of the attended rows (``rows [P, F + A + 1]``
-        with the bias column, packed as ``layout`` says, in the order of ``own_token``); and the rows'
-        per-head weights ``[P, heads]`` (with the pure-torch path only when recording).
-
-        The same result as projecting every token to keys and values, cheaper for one query: no key
-        or value is computed per row. The key projection is folded into the query (``q_h . W_k,h
-        token = (W_k,h^T q_h) . token``), the value projection applied after the weighted sum of
-        tokens (``sum_j w_j W_v,h token_j = W_v,h sum_j w_j token_j``); both are bias-free, as in
-        the reference. For learner batches ``out_trans`` is also folded into ``fc2`` (a linear map
-        of the same vector); acting batches apply the layers one by one.
-        """
-        m, hid = own_token.shape
-        heads = self.n_heads
-        d = hid // heads
-        w_q, w_k, w_v = self.in_trans.weight.split(hid)
-        q = own_token @ w_q.T  # [M, K]
-        # [heads, d, K]: keys (with the score scale) and values of tokens.
-        w_k2 = w_k.view(heads, d, hid) * (1.0 / math.sqrt(d))
-        w_v2 = w_v.view(heads, d, hid)
-        if layout.kernel is not None:
-            # The native kernel: the folded queries and the value projection as batched GEMMs (one
-            # per head), everything per row in the kernel.
-            u = torch.bmm(q.view(m, heads, d).transpose(0, 1), w_k2)  # [heads, M, K]
-            context, weights = _AttendRaggedRows.apply(rows, w_first, u, layout.start, layout.kernel)
-            values = torch.bmm(context, w_v2.transpose(1, 2)).transpose(0, 1)  # [M, heads, d]
-        else:
-            values, weights = _AttendHiddenRows.apply(
-                rows, w_first, q.view(m, heads, d), w_k2, w_v2, layout.blocks, layout.ignore, self.record_weights
-            )
-        values = values.reshape(m, hid)
-        out, fc2 = self.out_trans, self.fc2
-        if m <= ATTEND_MASKED_MAX:
-            return torch.relu(fc2(out(values))), weights
-        # Folding out_trans into fc2 costs a [out, K] x [K, K] product per call: it pays for learner
-        # batches, not for the few agent-steps of acting.
-        x = torch.addmm(fc2.bias + fc2.weight @ out.bias, values, (fc2.weight @ out.weight).T)
-        return torch.relu(x), weights
 
 
 class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI):
@@ -762,7 +232,7 @@ class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI
             self.mlp_rows: list[int] | None = mlp_rows
             offsets = [sum(type_caps[:l]) for l in range(len(type_caps))]
             rows = [o + i for o, n in zip(offsets, mlp_rows, strict=True) for i in range(n)]
-            encoder: nn.Module = _MLPEncoder(rows, n_features, n_actions, rnn_input_dim)
+            encoder: nn.Module = MLPEncoder(rows, n_features, n_actions, rnn_input_dim)
         else:
             n_heads = _positive_int(cfg, "n_heads", _DEFAULT_N_HEADS)
             embed_dim = _positive_int(cfg, "attn_embed_dim", _DEFAULT_ATTN_EMBED_DIM)
@@ -786,7 +256,7 @@ class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI
                     f"{row_actions_shape}"
                 )
             self.mlp_rows = None
-            encoder = _AttentionEncoder(n_features, n_actions, embed_dim, rnn_input_dim, n_heads)
+            encoder = AttentionEncoder(n_features, n_actions, embed_dim, rnn_input_dim, n_heads)
 
         #: The sub-networks: encoder (per step, batched over T), GRU cell, Q head.
         self.nets = nn.ModuleDict(
@@ -934,9 +404,9 @@ class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI
         sums to 1 over the attended rows, 0 elsewhere); None before one."""
         return self._attention_encoder().weights
 
-    def _attention_encoder(self) -> _AttentionEncoder:
+    def _attention_encoder(self) -> AttentionEncoder:
         encoder = self.nets["encoder"]
-        if not isinstance(encoder, _AttentionEncoder):
+        if not isinstance(encoder, AttentionEncoder):
             raise ValueError(f"attention weights need the attention backbone, this module has {self.backbone!r}")
         return encoder
 

@@ -80,7 +80,7 @@ from ray.rllib.utils.annotations import override
 from ray.rllib.utils.typing import NetworkType
 from torch import nn
 
-from rllib_ff.modules.agent import attend_queries
+from rllib_ff.modules.attention_rows import attend_queries
 
 __all__ = [
     "FLEX_QMIX",
