@@ -584,7 +584,7 @@ def test_attention_encoder_equals_its_plain_reference(imagined: bool, attend_pat
 
 
 def _plain_attend_hidden_rows(rows, w_first, q, w_k2, w_v2, blocks, ignore):
-    """What :class:`rllib_ff.modules.attention_rows.AttendHiddenRows` computes, written with plain differentiable ops."""
+    """What :class:`rllib_ff.modules.attention_rows.AttendHiddenRows` computes, in plain differentiable ops."""
     values = []
     lo = p = 0
     for n, c in blocks:

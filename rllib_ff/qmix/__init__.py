@@ -1,4 +1,5 @@
-"""QMIX on RLlib's new API stack: config + algorithm (``qmix.py``), framework-free learner logic
+"""QMIX on RLlib's new API stack: the knobs (``config.py``, checked by ``validation.py``), the algorithm
+(``qmix.py``: ``QMIXConfig`` and ``QMIX``), framework-free learner logic
 (``qmix_learner.py``), the torch learner (``torch/``), episode -> joint arrays conversion
 (``episodes.py``) and the whole-episode replay (``replay.py``)."""
 
