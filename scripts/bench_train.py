@@ -784,31 +784,11 @@ def header(log: Callable, env: str, overrides: dict[str, Any], seconds: float, w
     )
 
 
-def parse_set(items: Sequence[str]) -> dict[str, Any]:
-    """``key=value`` overrides; values are YAML scalars (``1e-3`` a float, ``true`` a bool)."""
-    import yaml
-
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key.strip():
-            raise ValueError(f"expected key=value, got {item!r}")
-        # YAML 1.1 reads 1e-3 (no dot) as a string: retry such a value as a float.
-        parsed = yaml.safe_load(value)
-        if isinstance(parsed, str):
-            try:
-                parsed = float(value)
-            except ValueError:
-                pass
-        out[key.strip()] = parsed
-    return out
-
-
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     import mpev2
     from mpev2.domains import COMPOSITION_WEIGHTS
 
-    from rllib_ff.configs import METHODS
+    from rllib_ff.configs import METHODS, parse_set_items
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="spread", choices=list(mpev2.ENVS), help="MPEv2 env (in-domain)")
@@ -817,7 +797,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         nargs="+",
         default=[],
         metavar="KEY=VALUE",
-        help="QMIXConfig overrides on top of the env's defaults, values as YAML scalars",
+        help="QMIXConfig overrides on top of the env's defaults, values in YAML (as train.py's --set)",
     )
     p.add_argument("--full-replay", action="store_true", help="fill the replay to capacity and print the peak RSS then")
     p.add_argument(
@@ -842,9 +822,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     if args.seconds <= 0 or args.warmup_iters < 0 or args.repeats < 1:
         p.error("--seconds must be > 0, --warmup-iters >= 0 and --repeats >= 1")
     try:
-        args.overrides = parse_set(args.set)
+        args.overrides = parse_set_items(args.set)
     except ValueError as e:
-        p.error(f"--set: {e}")
+        p.error(str(e))
     return args
 
 

@@ -33,19 +33,6 @@ from collections.abc import Sequence
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
-def parse_set(items: Sequence[str]) -> dict[str, object]:
-    """``key=value`` pairs; values are YAML scalars (``1e-3`` is a float, ``true`` a bool)."""
-    import yaml
-
-    out: dict[str, object] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--set expects key=value, got {item!r}")
-        out[key] = yaml.safe_load(value)
-    return out
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="spread")
@@ -56,6 +43,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--profile", action="store_true")
     p.add_argument("--compare-reference", action="store_true")
     args = p.parse_args(argv)
+    from rllib_ff.configs import parse_set_items
+
+    try:
+        overrides = parse_set_items(args.set)
+    except ValueError as e:
+        p.error(str(e))
 
     import numpy as np
     import torch
@@ -67,7 +60,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    cfg = build_config(args.env, args.method, seed=0, overrides=parse_set(args.set), num_env_runners=0)
+    cfg = build_config(args.env, args.method, seed=0, overrides=overrides, num_env_runners=0)
     cfg.validate()
     agent_ids = cfg.env_info().agent_ids
 

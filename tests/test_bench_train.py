@@ -9,6 +9,7 @@ import os
 import re
 from types import ModuleType
 
+import conftest
 import pytest
 from conftest import load_script
 
@@ -88,11 +89,20 @@ def test_learner_ceiling_and_fraction() -> None:
 
 
 def test_set_overrides_are_yaml_scalars() -> None:
+    """The one ``--set`` parser of every script (rllib_ff.configs.parse_set_items, YAML 1.2): here,
+    in bench_update.py and in train.py the same items give the same values (``no`` a string)."""
     bench = load_bench_train()
-    args = bench.parse_args(["--env", "tag", "--set", "lr=1e-3", "num_updates_per_iteration=8", "double_q=false"])
+    items = ["lr=1e-3", "num_updates_per_iteration=8", "double_q=false", "overlap_sampling=no"]
+    args = bench.parse_args(["--env", "tag", "--set", *items])
     assert args.env == "tag"
-    assert args.overrides == {"lr": 1e-3, "num_updates_per_iteration": 8, "double_q": False}
+    assert args.overrides == {"lr": 1e-3, "num_updates_per_iteration": 8, "double_q": False, "overlap_sampling": "no"}
     assert isinstance(args.overrides["lr"], float)
+    from rllib_ff.configs import parse_set_items
+
+    assert parse_set_items(items) == args.overrides
+    for path in [*conftest.SCRIPTS.glob("*.py"), *(conftest.SCRIPTS.parent / "rllib_ff").rglob("*.py")]:
+        source = path.read_text()
+        assert "def parse_set(" not in source and "yaml.safe_load" not in source, path
 
 
 def test_summary_reports_medians_and_ff_overhead_per_repeat() -> None:

@@ -22,6 +22,7 @@ from rllib_ff.configs import (
     FLICKER_FUSION,
     METHODS,
     REFIL_KEY,
+    YAMLLoader,
     check_budget,
     is_int,
     load_defaults,
@@ -239,7 +240,7 @@ def load_plan(path: str | os.PathLike) -> Plan:
     source = str(path)
     try:
         with open(path) as f:
-            data = yaml.safe_load(f)
+            data = yaml.load(f, Loader=YAMLLoader)  # the project's one YAML reading (1.2 numbers and booleans)
     except OSError as e:
         raise ValueError(f"{source}: cannot read the plan: {e}") from e
     except yaml.YAMLError as e:
