@@ -13,6 +13,8 @@ import conftest
 import pytest
 from conftest import load_script
 
+from rllib_ff.perf import probe, totals
+
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # before ray starts its worker processes
 
 
@@ -120,7 +122,7 @@ def test_summary_reports_medians_and_ff_overhead_per_repeat() -> None:
             sample_steps=int(rate * 11),
         )
         r.sample_wall_s = 10.0
-        r.runner_s = {bench.R_SAMPLE: 4.0}
+        r.runner_s = {totals.R_SAMPLE: 4.0}
         r.dropout_s = 4.0 * dropout_share
         r.probe_ms = (rate / 100, rate / 100 + 2.0)  # e.g. qmix_mlp at 1000: 10 and 12 ms
         return r
@@ -155,12 +157,11 @@ def test_machine_probe_times_the_same_work() -> None:
     global RNG as it found them, and does the same work every call (same output gradient)."""
     import torch
 
-    bench = load_bench_train()
     threads = torch.get_num_threads()
     torch.manual_seed(123)
     expected = torch.rand(3)
     torch.manual_seed(123)
-    ms = [bench.machine_probe() for _ in range(2)]
+    ms = [probe.machine_probe() for _ in range(2)]
     assert all(0 < x < 60_000 for x in ms), ms
     assert torch.get_num_threads() == threads
     torch.testing.assert_close(torch.rand(3), expected)  # the probe's init did not draw from it
@@ -168,9 +169,8 @@ def test_machine_probe_times_the_same_work() -> None:
 
 def test_agent_steps_of_a_result() -> None:
     """RLlib's per-agent lifetime counts (new API stack) are summed; a plain count is taken as is."""
-    bench = load_bench_train()
-    assert bench.agent_step_total({"agent_0": 300, "agent_1": 200.0}) == 500
-    assert bench.agent_step_total(42) == 42 and bench.agent_step_total(None) == 0
+    assert totals.agent_step_total({"agent_0": 300, "agent_1": 200.0}) == 500
+    assert totals.agent_step_total(42) == 42 and totals.agent_step_total(None) == 0
 
 
 @pytest.mark.parametrize(
