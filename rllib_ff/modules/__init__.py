@@ -1,7 +1,12 @@
 """QMIX RLModules: the shared recurrent agent network (MLP / attention backbone) and the mixers.
 
-See :mod:`rllib_ff.modules.agent` and :mod:`rllib_ff.modules.mixer` for ``model_config`` keys
-and batch shapes.
+The RLModules (``model_config`` keys, batch shapes): :mod:`rllib_ff.modules.agent` and
+:mod:`rllib_ff.modules.mixer`. The networks they run: the agent's encoders
+(:mod:`rllib_ff.modules.encoders`) and the mixing networks (:mod:`rllib_ff.modules.mixing`).
+The accelerators, each chosen in one place and tested equal to the plain ops:
+:mod:`rllib_ff.modules.attention_rows` (with the native kernel of :mod:`rllib_ff.modules.native`)
+and :mod:`rllib_ff.modules.packed_gru`; the reference's absent-agent rule:
+:mod:`rllib_ff.modules.absent_agents`.
 """
 
 from __future__ import annotations

@@ -283,7 +283,7 @@ def attend_queries(
 ) -> torch.Tensor:
     """Single-query attention of ``Q = S n`` queries over token rows, through the attention encoder's
     per-row machinery (the native kernel, else :class:`AttendHiddenRows`), for the attention
-    mixer's hypernetworks (:class:`rllib_ff.modules.mixer.AttentionHyperNet`).
+    mixer's hypernetworks (:class:`rllib_ff.modules.mixing.AttentionHyperNet`).
 
     ``rows [S, R, D + 1]`` (the inputs of ``S`` steps, with the bias column), query ``i`` belongs to
     step ``i // n`` and attends its rows ``attend[i] [R]`` (none: values 0); ``w_first [D + 1, K]``
