@@ -173,7 +173,8 @@ def qmix_trial(params: Mapping[str, Any]) -> None:
     """Tune function trainable: one QMIX training run (see the module docstring)."""
     from ray import tune
 
-    from rllib_ff.experiment import CHECKPOINT_DIR, build_config, run
+    from rllib_ff.experiment import build_config, run
+    from rllib_ff.run_folder import CHECKPOINT_DIR
 
     ctx = params[SWEEP_CONTEXT]
     sampled = {k: params[k] for k in ctx["search_keys"]}

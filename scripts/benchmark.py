@@ -38,7 +38,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 from rllib_ff.benchmark import DEFAULT_MAX_FAILURES, BenchmarkFailed, load_plan, run_benchmark, write_reports
 from rllib_ff.benchmark.trials import check_storage
 from rllib_ff.cli import non_negative_float, non_negative_int, positive_int
-from rllib_ff.experiment import check_writable_dir, init_ray
+from rllib_ff.experiment import init_ray
+from rllib_ff.run_folder import check_writable_dir
 
 
 def parser() -> argparse.ArgumentParser:

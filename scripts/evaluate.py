@@ -49,7 +49,7 @@ from rllib_ff.evaluation import (
     load_trained_agent,
     paired_difference,
 )
-from rllib_ff.experiment import atomic_write_text, check_writable_dir
+from rllib_ff.run_folder import atomic_write_text, check_writable_dir
 
 HEADER = ("domain", "team return mean +- std", "min", "max", "episodes", "parameters")
 

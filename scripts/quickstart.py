@@ -30,7 +30,8 @@ import mpev2
 from rllib_ff.cli import non_negative_int, positive_int
 from rllib_ff.configs import METHODS, load_defaults
 from rllib_ff.evaluation import evaluate
-from rllib_ff.experiment import CHECKPOINT_DIR, atomic_write_text, build_config, check_writable_dir, init_ray, run
+from rllib_ff.experiment import build_config, init_ray, run
+from rllib_ff.run_folder import CHECKPOINT_DIR, atomic_write_text, check_writable_dir
 
 EVAL_SEED = 10_000
 #: Where the evidence run (plans/evidence.yaml: 1M steps, 3 seeds) keeps its committed results.

@@ -33,7 +33,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from rllib_ff.cli import non_negative_float, non_negative_int, positive_int
 from rllib_ff.configs import METRICS, load_sweep_config
-from rllib_ff.experiment import atomic_write_text, init_ray
+from rllib_ff.experiment import init_ray
+from rllib_ff.run_folder import atomic_write_text
 from rllib_ff.sweep import check_resources, format_summary, make_tuner, restore_tuner, smoke_config, summarize
 
 

@@ -14,7 +14,7 @@ and exits with 130 / 143. ``--resume`` continues the run in ``--out`` from its l
 (env steps, epsilon, target-network clock, evaluation rows); the arguments must be the same as
 the run's first start, else it is refused with the differences. An ``--out`` holding a run is
 refused without ``--resume``. The run holds an exclusive lock on ``--out`` (``<out>/run.lock``,
-:func:`rllib_ff.experiment.lock_out_dir`) from before that check to its end: a second run started
+:func:`rllib_ff.run_folder.lock_out_dir`) from before that check to its end: a second run started
 on the same ``--out`` meanwhile is refused at once, naming the folder and the holder's pid. A
 checkpoint left half-swapped by a crash (``.checkpoint.old``) is repaired first, with a message.
 Exit codes: 0 done, 1 error, 2 bad arguments, 130/143 interrupted.
@@ -41,20 +41,17 @@ import mpev2
 
 from rllib_ff.cli import non_negative_float, non_negative_int, output_path, positive_int
 from rllib_ff.configs import METHODS, load_defaults, parse_set_items
-from rllib_ff.experiment import (
+from rllib_ff.experiment import RunInterrupted, build_config, init_ray, run
+from rllib_ff.metrics import EVAL_RETURN
+from rllib_ff.run_folder import (
     CHECKPOINT_DIR,
     EVAL_CSV,
     OutDirLocked,
-    RunInterrupted,
-    build_config,
     check_writable_dir,
-    init_ray,
     lock_out_dir,
     old_checkpoint_path,
     recover_checkpoint,
-    run,
 )
-from rllib_ff.metrics import EVAL_RETURN
 
 if TYPE_CHECKING:
     from rllib_ff.qmix.qmix import QMIXConfig

@@ -115,7 +115,8 @@ def test_evaluate_script_refuses_an_unwritable_out_before_any_episode(
 def _report_plan_and_run(tmp_path: Path):
     """A one-run benchmark plan and that run's folder with a valid final_eval.json and eval.csv."""
     import rllib_ff.benchmark as bm
-    from rllib_ff.experiment import EVAL_CSV, csv_fields
+    from rllib_ff.experiment import csv_fields
+    from rllib_ff.run_folder import EVAL_CSV
 
     plan = bm.parse_plan(
         {

@@ -33,7 +33,8 @@ from PIL import Image
 import rllib_ff.benchmark as bm
 import rllib_ff.benchmark.plots as bm_plots
 from rllib_ff.configs import FF_EVAL_SUFFIX, METHODS
-from rllib_ff.experiment import CSV_FIELDS, EVAL_CSV, RUN_STATE, build_config, csv_fields, is_finished, run
+from rllib_ff.experiment import CSV_FIELDS, build_config, csv_fields, run
+from rllib_ff.run_folder import EVAL_CSV, RUN_STATE, is_finished
 
 ROOT = Path(__file__).resolve().parents[1]
 PLANS = ROOT / "plans"
@@ -319,7 +320,7 @@ def fake_runs(bench: Path, plan: bm.Plan, rng: np.random.Generator, skip: tuple 
 
 def finish_fake_runs(bench: Path, plan: bm.Plan) -> None:
     """Mark :func:`fake_runs`' runs finished (a run state saying so), as a trained run's checkpoint does."""
-    from rllib_ff.experiment import CHECKPOINT_DIR
+    from rllib_ff.run_folder import CHECKPOINT_DIR
 
     for r in plan.runs():
         out = bm.run_dir(bench, *r)
@@ -385,7 +386,7 @@ def test_collected_runs_leave_their_lock_behind(tmp_path: Path) -> None:
     """Run folders collected from ``--storage`` into ``--out`` are finished records: their ``run.lock``
     (the trainer's pid and host) is not copied, everything else is."""
     from rllib_ff.benchmark.trials import collect_runs
-    from rllib_ff.experiment import LOCK_FILE
+    from rllib_ff.run_folder import LOCK_FILE
 
     plan = bm.load_plan(write_plan(tmp_path, GOOD_PLAN))
     storage, bench = tmp_path / "storage" / plan.name, tmp_path / "out" / plan.name

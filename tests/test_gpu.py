@@ -121,8 +121,9 @@ def test_short_training_with_the_learner_on_the_gpu(
     """Spread trains with the learner on the GPU; the periodic greedy evaluation (on the learner's
     module, entering agents' states included) runs there; the checkpoint evaluates on the CPU."""
     from rllib_ff.evaluation import evaluate
-    from rllib_ff.experiment import CHECKPOINT_DIR, run
+    from rllib_ff.experiment import run
     from rllib_ff.qmix.constants import AGENT_MODULE
+    from rllib_ff.run_folder import CHECKPOINT_DIR
 
     config = build_config("spread", method, overrides={**TINY_OVERRIDES, **overrides}, num_gpus_per_learner=1)
     algo, rows = run(

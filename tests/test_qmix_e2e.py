@@ -40,10 +40,11 @@ from rllib_ff import QMIX, QMIXConfig
 from rllib_ff.contract import inspect_env
 from rllib_ff.examples import TwoStepGame
 from rllib_ff.examples.coop_env import OPTIMAL_RETURN, PAYOFF_2B, REWARD_2A
-from rllib_ff.experiment import build_config, save_checkpoint
+from rllib_ff.experiment import build_config
 from rllib_ff.qmix.constants import AGENT_MODULE, EPSILON, NUM_TARGET_UPDATES
 from rllib_ff.qmix.qmix import TEAM_RETURNS, piecewise_linear
 from rllib_ff.rollout import RecurrentModulePolicy, run_episodes
+from rllib_ff.run_folder import save_checkpoint
 
 NUM_CPUS = 2
 SEED = 0

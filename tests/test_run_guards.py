@@ -25,19 +25,7 @@ import pytest
 from conftest import load_script
 from ray.rllib.utils.metrics import ALL_MODULES, LEARNER_RESULTS
 
-from rllib_ff.experiment import (
-    CHECKPOINT_DIR,
-    NUM_GRADIENT_UPDATES,
-    ROW_ONLY_FIELDS,
-    RUN_STATE,
-    OutDirLocked,
-    ZeroUpdatesWarning,
-    build_config,
-    csv_fields,
-    lock_out_dir,
-    old_checkpoint_path,
-    run,
-)
+from rllib_ff.experiment import NUM_GRADIENT_UPDATES, ROW_ONLY_FIELDS, ZeroUpdatesWarning, build_config, csv_fields, run
 from rllib_ff.metrics import ENV_STEPS
 from rllib_ff.qmix.constants import (
     NUM_GRADIENT_UPDATES_LIFETIME,
@@ -46,6 +34,7 @@ from rllib_ff.qmix.constants import (
     TEAM_RETURN_MEAN,
     TEAM_RETURN_STD,
 )
+from rllib_ff.run_folder import CHECKPOINT_DIR, RUN_STATE, OutDirLocked, lock_out_dir, old_checkpoint_path
 
 
 class ScriptedAlgo:

@@ -24,16 +24,8 @@ import pytest
 from conftest import load_script
 
 from rllib_ff.configs import parse_set_items
-from rllib_ff.experiment import (
-    CHECKPOINT_DIR,
-    EVAL_CSV,
-    RUN_STATE,
-    build_config,
-    check_writable_dir,
-    is_finished,
-    read_run_state,
-    run,
-)
+from rllib_ff.experiment import build_config, run
+from rllib_ff.run_folder import CHECKPOINT_DIR, EVAL_CSV, RUN_STATE, check_writable_dir, is_finished, read_run_state
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "train.py"

@@ -33,7 +33,7 @@ at once as the Ray cluster fits (:mod:`rllib_ff.benchmark.trials`: scheduling, r
    ``<out>/<name>/runs/<env>/<method>/seed<seed>/`` (``eval.csv``: the periodic greedy
    evaluation in every domain; ``checkpoint``, saved at every periodic evaluation; ``run.json``:
    the run's spec; ``trial.json``: the trial's node and start/end time). A finished run (its
-   checkpoint says so: ``rllib_ff.experiment.is_finished``) with its final evaluation is skipped
+   checkpoint says so: ``rllib_ff.run_folder.is_finished``) with its final evaluation is skipped
    (not even scheduled); an unfinished one (killed mid-training, or a failed attempt) is trained
    again from its start, so each run's data comes from one uninterrupted training; if its
    ``run.json`` differs from the plan's spec for it, that is a ``ValueError`` (use another name);

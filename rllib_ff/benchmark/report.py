@@ -222,7 +222,8 @@ def collect(plan: Plan, bench_dir: Path) -> tuple[pd.DataFrame, pd.DataFrame, li
     (:func:`read_final_eval`, :func:`read_eval_csv`), a run that is not the plan's (another budget,
     overrides, eval domains, final-evaluation episodes or seed) one naming the run, field and both
     values (:func:`check_run_against_plan`)."""
-    from rllib_ff.experiment import EVAL_CSV, domain_columns
+    from rllib_ff.experiment import domain_columns
+    from rllib_ff.run_folder import EVAL_CSV
 
     results, curves, missing = [], [], []
     columns = [ENV_STEPS, *(c for d in EVAL_DOMAINS for c in domain_columns(d))]
@@ -311,7 +312,7 @@ def write_reports(
     plan: Plan, bench_dir: str | os.PathLike, *, allow_missing: bool = False, log: Callable[[str], None] | None = None
 ) -> dict[str, Path]:
     """Write ``REPORT_FILES`` into ``bench_dir`` from its finished runs (see the module docstring)."""
-    from rllib_ff.experiment import atomic_write_text
+    from rllib_ff.run_folder import atomic_write_text
 
     log = log or (lambda s: print(s, file=sys.stderr, flush=True))
     bench_dir = Path(bench_dir)

@@ -21,7 +21,7 @@ from rllib_ff.benchmark.plan import EVAL_DOMAINS, FF_EVAL_RETURNS, FINAL_EVAL, R
 
 def write_json(path: Path, obj: Any) -> None:
     """``obj`` as indented JSON into ``path``, atomically."""
-    from rllib_ff.experiment import atomic_write_text
+    from rllib_ff.run_folder import atomic_write_text
 
     atomic_write_text(path, json.dumps(obj, indent=2) + "\n")
 
@@ -64,7 +64,7 @@ def run_done(plan: Plan, out: Path, method: str) -> bool:
     """Whether ``out`` holds a finished training of ``method`` and the plan's complete final
     evaluation of it (:func:`final_eval_complete`); a finished run without it is scheduled again,
     which evaluates it without training (:func:`train_run`, :func:`evaluate_run`)."""
-    from rllib_ff.experiment import is_finished
+    from rllib_ff.run_folder import is_finished
 
     return out.is_dir() and is_finished(out) and final_eval_complete(final_eval(plan, out), method)
 
@@ -85,7 +85,8 @@ def train_run(
     An unfinished run there (killed mid-training) is trained again from its start.
     ``num_env_runners`` and ``num_gpus_per_learner`` are resources, not part of the run's spec.
     """
-    from rllib_ff.experiment import CHECKPOINT_DIR, build_config, is_finished, run
+    from rllib_ff.experiment import build_config, run
+    from rllib_ff.run_folder import CHECKPOINT_DIR, is_finished
 
     check_run_spec(plan, env, method, seed, out)
     if is_finished(out):
@@ -125,7 +126,7 @@ def evaluate_run(plan: Plan, env: str, method: str, out: Path, *, log: Callable[
     only row of the report. A matching ``final_eval.json`` without it gets it added."""
     from rllib_ff.configs import has_flicker_fusion
     from rllib_ff.evaluation import evaluate
-    from rllib_ff.experiment import CHECKPOINT_DIR
+    from rllib_ff.run_folder import CHECKPOINT_DIR
 
     wants_ff_eval = not has_flicker_fusion(method)
     done = final_eval(plan, out)

@@ -29,7 +29,7 @@ at ``RAY_ADDRESS``):
    ``<storage>/<name>/tune/<start time>-<random>/``; on the console it is ``verbose=1`` (a status
    table now and then, a few lines per trial), and each trial logs its evaluations, not every iteration.
 3. **Collect.** Every run done in the storage is copied into the output folder (each folder
-   swapped in whole, :func:`rllib_ff.experiment.swap_in_dir`; skipped when the two already hold
+   swapped in whole, :func:`rllib_ff.run_folder.swap_in_dir`; skipped when the two already hold
    the same run, and a no-op when the storage is the output).
 4. **Report.** When every run of the plan is done, :func:`~rllib_ff.benchmark.report.write_reports`
    writes the report into ``<out_root>/<name>/``, the same files as before the benchmark ran on
@@ -178,7 +178,7 @@ def benchmark_trial(
 def _same_run(a: Path, b: Path) -> bool:
     """Whether the run folders ``a`` and ``b`` hold the same finished run (same run state, final
     evaluation and trial record, byte for byte)."""
-    from rllib_ff.experiment import CHECKPOINT_DIR, RUN_STATE
+    from rllib_ff.run_folder import CHECKPOINT_DIR, RUN_STATE
 
     names = (Path(CHECKPOINT_DIR) / RUN_STATE, Path(FINAL_EVAL), Path(TRIAL_RECORD))
     for rel in names:
@@ -191,9 +191,9 @@ def _same_run(a: Path, b: Path) -> bool:
 def collect_runs(plan: Plan, storage_bench: Path, bench_dir: Path, *, log: Callable[[str], None]) -> int:
     """Copy every run done in ``storage_bench`` into ``bench_dir`` (see the module docstring); how many.
 
-    The run's lock file (``rllib_ff.experiment.LOCK_FILE``, the pid and host of whoever trained it)
+    The run's lock file (``rllib_ff.run_folder.LOCK_FILE``, the pid and host of whoever trained it)
     stays behind: it guards a folder being written, and a collected run is a finished record."""
-    from rllib_ff.experiment import LOCK_FILE, swap_in_dir
+    from rllib_ff.run_folder import LOCK_FILE, swap_in_dir
 
     if storage_bench.resolve() == bench_dir.resolve():
         return 0
@@ -217,7 +217,7 @@ def collect_runs(plan: Plan, storage_bench: Path, bench_dir: Path, *, log: Calla
 
 def _scheduled(plan: Plan, bench_dir: Path, storage_bench: Path, *, log: Callable[[str], None]) -> list[str]:
     """The runs to train or evaluate (step 1 of the module docstring), by :func:`run_name`."""
-    from rllib_ff.experiment import CHECKPOINT_DIR, is_finished
+    from rllib_ff.run_folder import CHECKPOINT_DIR, is_finished
 
     todo = []
     for env, method, seed in plan.runs():
