@@ -19,7 +19,8 @@ done
 bash scripts/setup_venv.sh || exit 1
 export OMP_NUM_THREADS=1
 .venv/bin/ruff check . || exit 1
-.venv/bin/python -m pytest ${args[@]+"${args[@]}"}
+# --durations: the slowest tests are named at the end of every run (the suite's time budget is ~15 min).
+.venv/bin/python -m pytest --durations=20 ${args[@]+"${args[@]}"}
 rc=$?
 if [ "$rc" -eq 5 ]; then
   echo "test.sh: pytest collected no tests (exit 5): treating as failure" >&2
