@@ -50,7 +50,7 @@ qmix_attention:
   rnn_input_dim: 32  # width of the fc layer in front of the GRU (attention output -> fc)
   rnn_hidden_dim: 64  # GRU state width
 ff_attention:
-  epsilon: [[0, 1.0], [5000000, 0.05]]  # [[env_step, value], ...] linear from 1.0 to 0.05 over 5000000 steps (anneals past the 3M budget: epsilon ends near 0.43, as the reference ran)
+  epsilon: [[0, 1.0], [5000000, 0.05]]  # [[env_step, value], ...] linear from 1.0 to 0.05 over 5000000 steps (anneals past the 3M budget, as the reference ran)
   lr: 0.0003  # RMSprop learning rate
   rnn_input_dim: 32  # width of the fc layer in front of the GRU (attention output -> fc)
   rnn_hidden_dim: 64  # GRU state width
@@ -60,7 +60,7 @@ refil:  # REFIL (the reference's refil config; mixer, replay, batch and updates 
   rnn_input_dim: 64  # width of the fc layer in front of the GRU (attention output -> fc; the reference's default)
   rnn_hidden_dim: 64  # GRU state width
 ff_refil:  # FlickerFusion + REFIL: refil's lr and widths, ff_attention's exploration (no reference config)
-  epsilon: [[0, 1.0], [5000000, 0.05]]  # [[env_step, value], ...] linear from 1.0 to 0.05 over 5000000 steps (anneals past the 3M budget: epsilon ends near 0.43, as the reference ran)
+  epsilon: [[0, 1.0], [5000000, 0.05]]  # [[env_step, value], ...] linear from 1.0 to 0.05 over 5000000 steps (anneals past the 3M budget, as the reference ran)
   lr: 0.0003  # RMSprop learning rate
   rnn_input_dim: 64  # width of the fc layer in front of the GRU (attention output -> fc; the reference's default)
   rnn_hidden_dim: 64  # GRU state width

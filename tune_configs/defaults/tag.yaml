@@ -35,22 +35,22 @@ attention:
   hypernet_activation: softmax  # mixing-weight activation: softmax over the embedding (reference: softmax_mixing_weights)
   absent_agents: masked  # absent agents contribute nothing (the reference's attention agent zeroes their Q and its mixer masks them)
 qmix_mlp:
-  epsilon: [[0, 1.0], [4000000, 0.3]]  # [[env_step, value], ...] linear from 1.0 to 0.3 over 4000000 steps (anneals past the 3M budget: epsilon ends near 0.43, as the reference ran)
+  epsilon: [[0, 1.0], [4000000, 0.3]]  # [[env_step, value], ...] linear from 1.0 to 0.3 over 4000000 steps (anneals past the 3M budget, as the reference ran)
   lr: 0.0005  # RMSprop learning rate
   rnn_input_dim: 128  # width of the fc layer in front of the GRU (MLP input -> fc)
   rnn_hidden_dim: 128  # GRU state width
 ff_mlp:
-  epsilon: [[0, 1.0], [4000000, 0.3]]  # [[env_step, value], ...] linear from 1.0 to 0.3 over 4000000 steps (anneals past the 3M budget: epsilon ends near 0.43, as the reference ran)
+  epsilon: [[0, 1.0], [4000000, 0.3]]  # [[env_step, value], ...] linear from 1.0 to 0.3 over 4000000 steps (anneals past the 3M budget, as the reference ran)
   lr: 0.0005  # RMSprop learning rate
   rnn_input_dim: 128  # width of the fc layer in front of the GRU (MLP input -> fc)
   rnn_hidden_dim: 128  # GRU state width
 qmix_attention:
-  epsilon: [[0, 1.0], [4000000, 0.3]]  # [[env_step, value], ...] linear from 1.0 to 0.3 over 4000000 steps (anneals past the 3M budget: epsilon ends near 0.43, as the reference ran)
+  epsilon: [[0, 1.0], [4000000, 0.3]]  # [[env_step, value], ...] linear from 1.0 to 0.3 over 4000000 steps (anneals past the 3M budget, as the reference ran)
   lr: 0.0005  # RMSprop learning rate
   rnn_input_dim: 128  # width of the fc layer in front of the GRU (attention output -> fc)
   rnn_hidden_dim: 128  # GRU state width
 ff_attention:
-  epsilon: [[0, 1.0], [4000000, 0.3]]  # [[env_step, value], ...] linear from 1.0 to 0.3 over 4000000 steps (anneals past the 3M budget: epsilon ends near 0.43, as the reference ran)
+  epsilon: [[0, 1.0], [4000000, 0.3]]  # [[env_step, value], ...] linear from 1.0 to 0.3 over 4000000 steps (anneals past the 3M budget, as the reference ran)
   lr: 0.0005  # RMSprop learning rate
   rnn_input_dim: 128  # width of the fc layer in front of the GRU (attention output -> fc)
   rnn_hidden_dim: 128  # GRU state width
@@ -60,7 +60,7 @@ refil:  # REFIL (the reference's refil config; mixer, replay, batch and updates 
   rnn_input_dim: 64  # width of the fc layer in front of the GRU (attention output -> fc; the reference's default)
   rnn_hidden_dim: 128  # GRU state width
 ff_refil:  # FlickerFusion + REFIL: refil's lr and widths, ff_attention's exploration (no reference config)
-  epsilon: [[0, 1.0], [4000000, 0.3]]  # [[env_step, value], ...] linear from 1.0 to 0.3 over 4000000 steps (anneals past the 3M budget: epsilon ends near 0.43, as the reference ran)
+  epsilon: [[0, 1.0], [4000000, 0.3]]  # [[env_step, value], ...] linear from 1.0 to 0.3 over 4000000 steps (anneals past the 3M budget, as the reference ran)
   lr: 0.0005  # RMSprop learning rate
   rnn_input_dim: 64  # width of the fc layer in front of the GRU (attention output -> fc; the reference's default)
   rnn_hidden_dim: 128  # GRU state width
