@@ -1171,7 +1171,7 @@ def test_flex_mixer_means_over_every_agent_slot() -> None:
     torch.manual_seed(1)
     n, big, d = 2, 4, 11
     state = flex_state(2, 3, n, 6, d, seed=2)
-    mixer = FlexQMixer(big, d, embed_dim=8, hypernet_embed=16, n_heads=2)
+    mixer = FlexQMixer(big, d, embed_dim=8, hypernet_embed=16, n_heads=2, activation="softmax")
     pad_rows = torch.zeros(2, 3, big - n, d)
     padded = MixerState(
         torch.cat([state.rows[..., :n, :], pad_rows, state.rows[..., n:, :]], dim=-2),
@@ -1282,7 +1282,7 @@ def test_flex_mixer_equals_its_plain_definition(imagined: bool, attend_path: str
     n, r, d = 3, 9, 11
     state = flex_state(2, 4, n, r, d, seed=7)
     agents = state.mask[..., :n]
-    mixer = FlexQMixer(6, d, embed_dim=8, hypernet_embed=32, n_heads=4).double()
+    mixer = FlexQMixer(6, d, embed_dim=8, hypernet_embed=32, n_heads=4, activation="softmax").double()
     state = type(state)(state.rows.double(), state.mask)
     group_masks = None
     q = torch.randn(2, 4, 2 * n if imagined else n, dtype=torch.float64)

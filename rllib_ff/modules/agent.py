@@ -7,12 +7,12 @@ the agent's own row first, zero padding rows; ``entity_mask``; ``last_action``; 
 backbone also ``entity_last_action``) and outputs one
 Q-value per discrete action, through a GRU cell that carries the agent's memory.
 
-``model_config`` keys
+``model_config`` keys (the default of a key not given: :data:`rllib_ff.modules.defaults.AGENT_DEFAULTS`)
 ---------------------
-- ``backbone``: ``"mlp"`` (default) or ``"attention"``.
-- ``rnn_input_dim``: int > 0, width of the fc layer in front of the GRU (default 64).
-- ``rnn_hidden_dim``: int > 0, width of the GRU state (default 64).
-- ``attn_embed_dim``: int > 0, token and attention width (``"attention"`` only, default 128).
+- ``backbone``: ``"mlp"`` or ``"attention"``.
+- ``rnn_input_dim``: int > 0, width of the fc layer in front of the GRU.
+- ``rnn_hidden_dim``: int > 0, width of the GRU state.
+- ``attn_embed_dim``: int > 0, token and attention width (``"attention"`` only).
 - ``hidden_dim``: legacy (checkpoints made before the widths were separate): when none of the
   three widths above is given, all three take this value.
 - ``type_caps``: list[int], required: the number of rows of every entity-type block of
@@ -26,7 +26,7 @@ Q-value per discrete action, through a GRU cell that carries the agent's memory.
 - ``flicker_fusion``: FlickerFusion's spec (``rllib_ff.flicker_fusion.FlickerFusionSpec.to_dict()``)
   or None. The network ignores it; it is stored here so that the checkpoint of the module says
   which dropout its inputs went through (evaluation rebuilds it from here).
-- ``n_heads``: int > 0, attention heads (``"attention"`` only, default 4); ``attn_embed_dim`` must
+- ``n_heads``: int > 0, attention heads (``"attention"`` only); ``attn_embed_dim`` must
   be divisible by it.
 - ``relative_features``: removed (the old attention encoder's); a nonzero value is refused.
 
@@ -113,6 +113,7 @@ from ray.rllib.utils.typing import NetworkType
 from torch import nn
 
 from rllib_ff.contract import Keys, check_n_train
+from rllib_ff.modules.defaults import AGENT_DEFAULTS
 from rllib_ff.modules.encoders import ATTEND, AttentionEncoder, MLPEncoder, imagined_masks
 from rllib_ff.modules.packed_gru import packed_gru, packed_gru_with_frozen
 
@@ -142,10 +143,6 @@ BACKBONES = ("mlp", "attention")
 
 #: A ``model_config`` key of the old attention encoder; refused when set (see ``setup``).
 REMOVED_RELATIVE_FEATURES = "relative_features"
-
-_DEFAULT_RNN_DIM = 64
-_DEFAULT_ATTN_EMBED_DIM = 128
-_DEFAULT_N_HEADS = 4
 
 
 def _int_list(cfg: Mapping[str, Any], key: str, *, length: int | None = None) -> list[int]:
@@ -194,15 +191,15 @@ class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI
         if last_action_shape != (n_actions,):
             raise ValueError(f"obs {Keys.LAST_ACTION!r} must have shape ({n_actions},), got {last_action_shape}")
 
-        backbone = cfg.get("backbone", "mlp")
+        backbone = cfg.get("backbone", AGENT_DEFAULTS["backbone"])
         if backbone not in BACKBONES:
             raise ValueError(f"model_config['backbone'] must be one of {BACKBONES}, got {backbone!r}")
         widths = ("rnn_input_dim", "rnn_hidden_dim", "attn_embed_dim")
         if "hidden_dim" in cfg and not any(k in cfg for k in widths):
-            legacy = _positive_int(cfg, "hidden_dim", _DEFAULT_RNN_DIM)
+            legacy = _positive_int(cfg, "hidden_dim", AGENT_DEFAULTS["rnn_hidden_dim"])
             cfg = {**cfg, **dict.fromkeys(widths, legacy)}
-        rnn_input_dim = _positive_int(cfg, "rnn_input_dim", _DEFAULT_RNN_DIM)
-        rnn_hidden_dim = _positive_int(cfg, "rnn_hidden_dim", _DEFAULT_RNN_DIM)
+        rnn_input_dim = _positive_int(cfg, "rnn_input_dim", AGENT_DEFAULTS["rnn_input_dim"])
+        rnn_hidden_dim = _positive_int(cfg, "rnn_hidden_dim", AGENT_DEFAULTS["rnn_hidden_dim"])
         type_caps = _int_list(cfg, "type_caps")
         if any(c < 1 for c in type_caps) or sum(type_caps) != n_rows:
             raise ValueError(
@@ -234,8 +231,8 @@ class QMIXAgentModule(TorchRLModule, QNetAPI, TargetNetworkAPI, InferenceOnlyAPI
             rows = [o + i for o, n in zip(offsets, mlp_rows, strict=True) for i in range(n)]
             encoder: nn.Module = MLPEncoder(rows, n_features, n_actions, rnn_input_dim)
         else:
-            n_heads = _positive_int(cfg, "n_heads", _DEFAULT_N_HEADS)
-            embed_dim = _positive_int(cfg, "attn_embed_dim", _DEFAULT_ATTN_EMBED_DIM)
+            n_heads = _positive_int(cfg, "n_heads", AGENT_DEFAULTS["n_heads"])
+            embed_dim = _positive_int(cfg, "attn_embed_dim", AGENT_DEFAULTS["attn_embed_dim"])
             if embed_dim % n_heads:
                 raise ValueError(
                     f"model_config['attn_embed_dim'] ({embed_dim}) must be divisible by model_config['n_heads'] "

@@ -6,19 +6,20 @@ is meant to be a ``learner_only`` module in the algorithm's ``MultiRLModuleSpec`
 runners never build it), so its ``_forward*`` methods are not implemented; the learner calls
 :meth:`MixerModule.mix` / :meth:`MixerModule.mix_target`.
 
-``MixerModule`` ``model_config`` keys
+``MixerModule`` ``model_config`` keys (the default of a key not given:
+:data:`rllib_ff.modules.defaults.MIXER_DEFAULTS`)
 -------------------------------------
-- ``mixer``: ``"qmix"`` (default), ``"flex_qmix"`` or ``"vdn"``.
+- ``mixer``: ``"qmix"``, ``"flex_qmix"`` or ``"vdn"``.
 - ``n_agents``: int > 0, agent slots ``N`` (required for ``"qmix"`` and ``"flex_qmix"``; for
   ``"flex_qmix"`` also the rows of the state's agent block).
 - ``state_dim``: int > 0, ``S`` = ``E * F`` of :func:`state_features` (required for ``"qmix"``).
 - ``n_features``, ``n_actions``: ints > 0, ``F`` and ``A`` (required for ``"flex_qmix"``).
-- ``n_heads``: int > 0, attention heads of ``"flex_qmix"``'s hypernetworks (default 4).
-- ``mixing_embed_dim``: int > 0 (default 32).
-- ``hypernet_embed_dim``: int > 0 (default 128).
-- ``hypernet_activation``: ``"abs"`` (default) or ``"softmax"``.
+- ``n_heads``: int > 0, attention heads of ``"flex_qmix"``'s hypernetworks.
+- ``mixing_embed_dim``: int > 0.
+- ``hypernet_embed_dim``: int > 0.
+- ``hypernet_activation``: ``"abs"`` or ``"softmax"``.
 - ``mixer_entities`` (``"flex_qmix"`` only): the entity rows its hypernetworks attend,
-  ``"agents"`` (default: the present agents only, as the reference code computes it: its MPEv2
+  ``"agents"`` (the present agents only, as the reference code computes it: its MPEv2
   envs' ``entity_mask``, which the reference's mixer attends with, marks only living agents
   present, so adversaries, targets and other non-agent entities never reach its mixer, nor
   REFIL's imagined groups there) or ``"all"`` (every present entity row).
@@ -45,6 +46,7 @@ from ray.rllib.utils.annotations import override
 from ray.rllib.utils.typing import NetworkType
 from torch import nn
 
+from rllib_ff.modules.defaults import MIXER_DEFAULTS
 from rllib_ff.modules.mixing import (
     FLEX_QMIX,
     HYPERNET_ACTIVATIONS,
@@ -96,16 +98,16 @@ class MixerModule(TorchRLModule, TargetNetworkAPI):
     @override(TorchRLModule)
     def setup(self) -> None:
         cfg: Mapping[str, Any] = self.model_config or {}
-        kind = cfg.get("mixer", "qmix")
+        kind = cfg.get("mixer", MIXER_DEFAULTS["mixer"])
         if kind not in MIXERS:
             raise ValueError(f"model_config['mixer'] must be one of {MIXERS}, got {kind!r}")
-        activation = cfg.get("hypernet_activation", "abs")
+        activation = cfg.get("hypernet_activation", MIXER_DEFAULTS["hypernet_activation"])
         if activation not in HYPERNET_ACTIVATIONS:
             raise ValueError(
                 f"model_config['hypernet_activation'] must be one of {HYPERNET_ACTIVATIONS}, got {activation!r}"
             )
         self.kind: str = kind
-        entities = cfg.get("mixer_entities") or MIXER_ENTITIES[0]
+        entities = cfg.get("mixer_entities") or MIXER_DEFAULTS["mixer_entities"]
         if entities not in MIXER_ENTITIES:
             raise ValueError(f"model_config['mixer_entities'] must be one of {MIXER_ENTITIES}, got {entities!r}")
         #: The rows ``"flex_qmix"`` attends (``model_config["mixer_entities"]``).
@@ -116,17 +118,17 @@ class MixerModule(TorchRLModule, TargetNetworkAPI):
             self.mixer = FlexQMixer(
                 n_agents,
                 _cfg_int(cfg, "n_features", None) + self.n_actions,
-                embed_dim=_cfg_int(cfg, "mixing_embed_dim", 32),
-                hypernet_embed=_cfg_int(cfg, "hypernet_embed_dim", 128),
-                n_heads=_cfg_int(cfg, "n_heads", 4),
+                embed_dim=_cfg_int(cfg, "mixing_embed_dim", MIXER_DEFAULTS["mixing_embed_dim"]),
+                hypernet_embed=_cfg_int(cfg, "hypernet_embed_dim", MIXER_DEFAULTS["hypernet_embed_dim"]),
+                n_heads=_cfg_int(cfg, "n_heads", MIXER_DEFAULTS["n_heads"]),
                 activation=activation,
             )
         elif kind == "qmix":
             self.mixer: nn.Module = QMixer(
                 _cfg_int(cfg, "n_agents", None),
                 _cfg_int(cfg, "state_dim", None),
-                embed_dim=_cfg_int(cfg, "mixing_embed_dim", 32),
-                hypernet_embed=_cfg_int(cfg, "hypernet_embed_dim", 128),
+                embed_dim=_cfg_int(cfg, "mixing_embed_dim", MIXER_DEFAULTS["mixing_embed_dim"]),
+                hypernet_embed=_cfg_int(cfg, "hypernet_embed_dim", MIXER_DEFAULTS["hypernet_embed_dim"]),
                 activation=activation,
             )
         else:

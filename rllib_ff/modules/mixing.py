@@ -126,9 +126,9 @@ class QMixer(nn.Module):
         n_agents: int,
         state_dim: int,
         *,
-        embed_dim: int = 32,
-        hypernet_embed: int = 128,
-        activation: str = "abs",
+        embed_dim: int,
+        hypernet_embed: int,
+        activation: str,
     ) -> None:
         super().__init__()
         _check_mixer_args(
@@ -357,10 +357,10 @@ class FlexQMixer(nn.Module):
         n_agents: int,
         entity_dim: int,
         *,
-        embed_dim: int = 32,
-        hypernet_embed: int = 128,
-        n_heads: int = 4,
-        activation: str = "softmax",
+        embed_dim: int,
+        hypernet_embed: int,
+        n_heads: int,
+        activation: str,
     ) -> None:
         super().__init__()
         _check_mixer_args(

@@ -14,21 +14,21 @@ episodes where RLlib's count timesteps (:meth:`QMIXBaseConfig.training`). Widths
 (``evaluation_duration_unit="episodes"``, the only unit allowed) and runs on the learner
 (``evaluation_num_env_runners=0``, the only value allowed); its result has RLlib's layout.
 
-Defaults are the reference code's (the paper's appendix agrees): RMSprop (alpha 0.99, eps 1e-5),
-lr 3e-4, gamma 0.99, grad-norm clip 10, target copy every 200 episodes, replay 5000 episodes,
-batch 32 episodes, 8 updates per sampled batch, reward standardization on, absent agents
-``absent_agents="masked"`` (:mod:`rllib_ff.modules.absent_agents`; ``"reference"``: the
-reference's QMIX-MLP rule, every agent slot from zero observations, which the MPEv2 defaults of
-``tune_configs/defaults/`` set for the MLP backbone), the time limit
-terminal (``bootstrap_truncation=False``: an episode's last transition has no bootstrap term,
-whether it ended by termination or by truncation at the env's time limit; the reference's
-pymarl runner marks the time-limit step terminal, since MPEv2's envs report no
-``episode_limit``; ``True`` bootstraps from the final observation at truncation, the textbook
-treatment of a time limit that is not part of the task); agent widths
-``rnn_input_dim`` (fc before the GRU) and ``rnn_hidden_dim`` (GRU), attention embed 128 with 4
-heads; mixer embed 32, hypernet embed 128. ``tune_configs/defaults/`` holds the per-(env, method)
-values. The mixer follows the backbone unless set (``mixer=None``): QMIX-MLP the MLP-hypernetwork
-``"qmix"``, QMIX-Attention (and REFIL) the reference's attention-hypernetwork ``"flex_qmix"``
+Defaults are the reference code's (the paper's appendix agrees): RMSprop (alpha 0.99, eps 1e-5), lr
+3e-4, gamma 0.99, grad-norm clip 10, target copy every 200 episodes, replay 5000 episodes, batch 32
+episodes, 8 updates per sampled batch, reward standardization on, absent agents
+``absent_agents="masked"`` (:mod:`rllib_ff.modules.absent_agents`; ``"reference"``: the reference's
+QMIX-MLP rule, every agent slot from zero observations, which the MPEv2 defaults of
+``tune_configs/defaults/`` set for the MLP backbone), the time limit terminal
+(``bootstrap_truncation=False``: an episode's last transition has no bootstrap term, whether it
+ended by termination or by truncation at the env's time limit; the reference's pymarl runner marks
+the time-limit step terminal, since MPEv2's envs report no ``episode_limit``; ``True`` bootstraps
+from the final observation at truncation, the textbook treatment of a time limit that is not part of
+the task); the networks' widths (``rnn_input_dim``, the fc before the GRU, ``rnn_hidden_dim``,
+``attn_embed_dim``, ``n_heads``, ``mixing_embed_dim``, ``hypernet_embed_dim``) default to
+:mod:`rllib_ff.modules.defaults`. ``tune_configs/defaults/`` holds the per-(env, method) values. The
+mixer follows the backbone unless set (``mixer=None``): QMIX-MLP the MLP-hypernetwork ``"qmix"``,
+QMIX-Attention (and REFIL) the reference's attention-hypernetwork ``"flex_qmix"``
 (:class:`rllib_ff.modules.FlexQMixer`); its weight activation follows the mixer unless set
 (``hypernet_activation=None``): ``"softmax"`` for ``"flex_qmix"`` (the reference's attention
 configs' ``softmax_mixing_weights``), ``"abs"`` otherwise. ``mixer_entities`` (``"flex_qmix"``):
@@ -77,6 +77,7 @@ from rllib_ff.env_runner import FreshEpisodeEnvRunner
 from rllib_ff.flicker_fusion import MODEL_CONFIG_KEY, FlickerFusionSpec
 from rllib_ff.modules import FLEX_QMIX, MixerModule, QMIXAgentModule
 from rllib_ff.modules.absent_agents import MODEL_CONFIG_KEY as ABSENT_AGENTS_KEY
+from rllib_ff.modules.defaults import AGENT_DEFAULTS, MIXER_DEFAULTS
 from rllib_ff.qmix.constants import (
     AGENT_MODULE,
     HYPERNET_ACTIVATIONS,
@@ -131,17 +132,17 @@ class QMIXBaseConfig(AlgorithmConfig):
         self.absent_agents = "masked"  # absent agent slots: "masked" or "reference" (modules/absent_agents.py)
         self.rmsprop_alpha = 0.99
         self.rmsprop_eps = 1e-5
-        # Model.
-        self.backbone = "mlp"
-        self.rnn_input_dim = 64  # fc width before the GRU
-        self.rnn_hidden_dim = 64  # GRU state width
-        self.attn_embed_dim = 128  # attention: token / attention width
-        self.n_heads = 4
+        # Model (the networks' defaults have one home: rllib_ff.modules.defaults).
+        self.backbone = AGENT_DEFAULTS["backbone"]
+        self.rnn_input_dim = AGENT_DEFAULTS["rnn_input_dim"]  # fc width before the GRU
+        self.rnn_hidden_dim = AGENT_DEFAULTS["rnn_hidden_dim"]  # GRU state width
+        self.attn_embed_dim = AGENT_DEFAULTS["attn_embed_dim"]  # attention: token / attention width
+        self.n_heads = AGENT_DEFAULTS["n_heads"]  # the agent's and flex_qmix's attention heads
         self.mixer: str | None = None  # None: the backbone's (BACKBONE_MIXERS)
-        self.mixing_embed_dim = 32
-        self.hypernet_embed_dim = 128
+        self.mixing_embed_dim = MIXER_DEFAULTS["mixing_embed_dim"]
+        self.hypernet_embed_dim = MIXER_DEFAULTS["hypernet_embed_dim"]
         self.hypernet_activation: str | None = None  # None: the mixer's (MIXER_ACTIVATIONS)
-        self.mixer_entities = "agents"  # flex_qmix attends the agent rows only, as the reference
+        self.mixer_entities = MIXER_DEFAULTS["mixer_entities"]  # flex_qmix: the agent rows only, as the reference
         self.n_train: Mapping[str, int] | Sequence[int] | None = None
         # REFIL (attention only): weight of the imagined TD loss; None = off (plain QMIX).
         self.refil_lambda: float | None = None
