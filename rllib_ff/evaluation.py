@@ -254,17 +254,18 @@ def render_episode(
     domain: str,
     path: str | os.PathLike,
     *,
-    seed: int = 0,
+    seed: int | None = None,
     fps: int = 10,
     obs_transform: ObsTransform | None = None,
 ) -> Path:
-    """Write a GIF/MP4 of one greedy episode of the checkpoint's team in ``domain``."""
+    """Write a GIF/MP4 of one greedy episode of the checkpoint's team in ``domain``, reset with
+    ``seed`` (None: the first of :func:`evaluate`'s default seeds, the team's evaluation seed)."""
     from mpev2.render import write_animation
 
     agent = _agent(checkpoint)
     env_config = {**mpev2_eval_env_config(agent, env, domain), "render_mode": "rgb_array"}
     frames: list[np.ndarray] = []
-    _play(agent, env_config, episodes=1, seed=seed, obs_transform=obs_transform, frames=frames)
+    _play(agent, env_config, episodes=1, seed=_seed(agent, seed), obs_transform=obs_transform, frames=frames)
     return write_animation(frames, path, fps=fps)
 
 

@@ -33,7 +33,6 @@ from rllib_ff.evaluation import evaluate
 from rllib_ff.experiment import build_config, init_ray, run
 from rllib_ff.run_folder import CHECKPOINT_DIR, atomic_write_text, check_writable_dir
 
-EVAL_SEED = 10_000
 #: Where the evidence run (plans/evidence.yaml: 1M steps, 3 seeds) keeps its committed results.
 EVIDENCE_DIR = "results/evidence"
 
@@ -69,9 +68,7 @@ def main(argv: list[str] | None = None) -> int:
             final_epsilon[method] = rows[-1]["epsilon"]
             algo.stop()
             ckpt = out / method / CHECKPOINT_DIR
-            results[method] = {
-                d: evaluate(ckpt, args.env, d, episodes=args.episodes, seed=EVAL_SEED).summary() for d in mpev2.DOMAINS
-            }
+            results[method] = {d: evaluate(ckpt, args.env, d, episodes=args.episodes).summary() for d in mpev2.DOMAINS}
     finally:
         ray.shutdown()
     print(f"\nMPEv2 {args.env}: greedy team return (mean +- std over {args.episodes} episodes), {args.steps} env steps")
@@ -101,9 +98,10 @@ def budget_note(env: str, steps: int, final_epsilon: dict[str, float]) -> str:
 
 
 def render_team(checkpoint: Path, env: str, path: Path) -> Path:
+    """The team's first OOD2 evaluation episode (the table's first, same reset seed), as a GIF."""
     from rllib_ff.evaluation import render_episode
 
-    return render_episode(checkpoint, env, "ood2", path, seed=EVAL_SEED)
+    return render_episode(checkpoint, env, "ood2", path)
 
 
 if __name__ == "__main__":

@@ -31,7 +31,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--domain", default="ood2", choices=mpev2.DOMAINS)
     p.add_argument("--out", required=True, help="output path ending in .gif or .mp4")
     p.add_argument("--policy", default="random", choices=POLICIES)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="the episode's reset seed (default: 0 for a scripted policy; with --checkpoint, the team's first "
+        "evaluation seed, as rllib_ff.evaluate)",
+    )
     p.add_argument("--train-window", action="store_true", help="entry steps from [0, t_max)")
     p.add_argument("--fps", type=int, default=10, help=f"frames per second, 1 to {MAX_GIF_FPS} for a .gif")
     p.add_argument("--checkpoint", default=None, help="an rllib_ff checkpoint: render the trained team")
@@ -44,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
             f"--fps must be an int in [1, {MAX_GIF_FPS}] for a .gif, got {args.fps} (GIF frame delays are whole "
             "hundredths of a second)"
         )
-    if args.seed < 0:
+    if args.seed is not None and args.seed < 0:
         p.error(f"--seed must be an int >= 0, got {args.seed}")
     if not args.out.lower().endswith((".gif", ".mp4")):
         p.error(f"--out must end in .gif or .mp4, got {args.out!r}")
@@ -54,7 +60,8 @@ def main(argv: list[str] | None = None) -> int:
         out = render_episode(args.checkpoint, args.env, args.domain, args.out, seed=args.seed, fps=args.fps)
         print(f"wrote {out} ({args.env} {args.domain}, trained team from {args.checkpoint})")
         return 0
-    frames = rollout_frames(args.env, args.domain, seed=args.seed, policy=args.policy, evaluation=not args.train_window)
+    seed = 0 if args.seed is None else args.seed
+    frames = rollout_frames(args.env, args.domain, seed=seed, policy=args.policy, evaluation=not args.train_window)
     out = write_animation(frames, args.out, fps=args.fps)
     print(f"wrote {out} ({len(frames)} frames, {args.env} {args.domain}, {args.policy} policy)")
     return 0

@@ -19,7 +19,7 @@ in-domain training, a periodic evaluation every ``test_interval`` env steps of
 takes each env's ``budget`` from ``tune_configs/defaults/<env>.yaml``. ``eval`` is optional
 (default ``{episodes: 15, seed: 50000}``); its reset seeds ``seed .. seed+episodes-1`` must not
 overlap the training seeds nor the periodic evaluation's reset seeds (training seed + 10000 + i,
-``rllib_ff.qmix.qmix.EVAL_SEED_OFFSET``). ``overrides`` is optional (default ``{}``); it may not
+``rllib_ff.rollout.EVAL_SEED_OFFSET``). ``overrides`` is optional (default ``{}``); it may not
 set ``backbone`` or ``flicker_fusion`` (those define the methods); :meth:`Plan.check_configs`
 builds and validates every run's ``QMIXConfig`` before any training starts.
 

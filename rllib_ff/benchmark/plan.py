@@ -190,7 +190,7 @@ def _overrides(source: str, value: Any) -> dict[str, Any]:
 
 def parse_plan(data: Any, source: str = "<plan>") -> Plan:
     """A :class:`Plan` from the YAML mapping ``data``; ``ValueError`` naming ``source`` and the field."""
-    from rllib_ff.qmix.qmix import EVAL_SEED_OFFSET
+    from rllib_ff.rollout import EVAL_SEED_OFFSET
 
     if not isinstance(data, dict):
         raise _plan_error(source, "<top level>", f"must be a mapping, got {type(data).__name__}", list(PLAN_KEYS))

@@ -231,7 +231,7 @@ class QMIX(Algorithm):
 
         Runs on the learner's agent module (the latest weights) with :func:`rllib_ff.rollout.run_episodes`;
         episode ``i`` is reset with ``seed + i``; ``seed`` defaults to
-        :func:`rllib_ff.rollout.evaluation_seed` of the config's seed (``config.seed + 10_000``), which
+        :func:`rllib_ff.rollout.evaluation_seed` of the config's seed (``config.seed + EVAL_SEED_OFFSET``), which
         ``rllib_ff.evaluate`` uses too, so that both play the same episodes and never a training one.
         """
         cfg: QMIXConfig = self.config
