@@ -80,6 +80,9 @@ class Keys:
 NO_LAST_ACTION = -1
 #: The info key of the episode's team return so far (every agent's info carries it).
 TEAM_RETURN = "team_return"
+#: The env-config key that names an env's domain (``QMIX.evaluate(domain=...)`` and
+#: ``rllib_ff.evaluate(team, env, "<name>")`` set it; MPEv2: ``in_domain`` / ``ood1`` / ``ood2``).
+DOMAIN_KEY = "domain"
 
 #: Env id prefix -> the function that registers that family's ids again (:func:`register_env_family`).
 _ENV_FAMILIES: dict[str, Any] = {}
@@ -309,6 +312,7 @@ def check_n_train(n_train: Sequence[int], type_caps: Sequence[int], *, where: st
 
 
 __all__ = [
+    "DOMAIN_KEY",
     "NO_LAST_ACTION",
     "TEAM_RETURN",
     "EnvInfo",

@@ -1,10 +1,15 @@
-"""Greedy evaluation of a trained team in any MPEv2 domain, with fixed seeds.
+"""Greedy evaluation of a trained team in any domain of its env (MPEv2's or one that follows the
+env contract), with fixed seeds.
 
 ``rllib_ff.evaluate(team, env, domain, episodes=15, seed=None)`` takes the team as a checkpoint
 path (its agent RLModule is loaded alone, :func:`rllib_ff.checkpoints.load_trained_agent`: no env
 runners, no learner), a live :class:`rllib_ff.QMIX` algorithm (its learner's agent module, the
 latest weights: :func:`trained_agent`) or a :class:`TrainedAgent`, and plays ``episodes`` greedy
-episodes of MPEv2 ``env`` in ``domain`` with the evaluation entry window
+episodes of ``env`` in ``domain`` (:func:`evaluation_env`: an MPEv2 name and domain name, e.g.
+``("spread", "ood1")``; or any env that follows the contract of :mod:`rllib_ff.contract`, as a
+registered id, a class or ``None`` for the team's training env, with a domain that is the
+``"domain"`` env-config value, a mapping of env-config entries, or ``None`` for the training
+config), with the env's evaluation entries (MPEv2: the evaluation entry window)
 (:func:`rllib_ff.rollout.run_episodes`: episode ``i`` reset with ``seed + i``, every agent's GRU
 state fresh when it appears, all present agents in one forward pass per step). ``seed=None`` is
 :func:`rllib_ff.rollout.evaluation_seed` of the team's training seed, the default of QMIX's
@@ -26,7 +31,7 @@ shape-fixing env settings (:data:`SHAPE_ENV_CONFIG_KEYS`: ``max_entities``) are 
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,7 +43,7 @@ from ray.rllib.algorithms.algorithm import Algorithm
 from ray.rllib.core.rl_module.rl_module import RLModule
 
 from rllib_ff.checkpoints import TrainedAgent, agent_module_path, load_agent_module, load_trained_agent
-from rllib_ff.contract import inspect_env
+from rllib_ff.contract import DOMAIN_KEY, evaluation_env_config, inspect_env, make_env
 from rllib_ff.flicker_fusion import FlickerFusionSpec
 from rllib_ff.qmix.constants import AGENT_MODULE
 from rllib_ff.rollout import ObsTransform, RecurrentModulePolicy, UniformRandomPolicy, evaluation_seed, run_episodes
@@ -124,6 +129,58 @@ def _seed(agent: TrainedAgent, seed: int | None) -> int:
     return evaluation_seed(agent.seed) if seed is None else int(seed)
 
 
+#: An env to evaluate in: an MPEv2 name (``mpev2.ENVS``), a registered env id, an env class or
+#: creator, or None (the team's training env).
+EnvArg = str | Callable[..., Any] | None
+#: A domain: a name (MPEv2: ``mpev2.DOMAINS``; another env: its ``"domain"`` env-config value), a
+#: mapping of env-config entries, or None (the team's training env config: in-domain).
+DomainArg = str | Mapping[str, Any] | None
+
+
+def evaluation_env(team: Team, env: EnvArg, domain: DomainArg) -> tuple[Callable[[], Any], str, str]:
+    """``(make, env label, domain label)``: a factory of the env :func:`evaluate` plays ``domain`` of
+    ``env`` in, for ``team``, and the names its result carries.
+
+    MPEv2 names: :func:`mpev2_eval_env_config` (the training env is checked). Any other env (a
+    registered id, a class, or None: the team's own): the team's training env config less
+    FlickerFusion's training entries plus the env's ``evaluation_env_config`` entries
+    (:func:`rllib_ff.contract.evaluation_env_config`, as ``QMIX.evaluate()`` builds its envs), then
+    the domain: a name sets :data:`rllib_ff.contract.DOMAIN_KEY`, a mapping's entries win.
+    ``ValueError`` naming the argument for a domain of the wrong kind.
+    """
+    agent = _agent(team)
+    if isinstance(env, str) and env in mpev2.ENVS:
+        if not isinstance(domain, str):
+            raise ValueError(f"domain={domain!r} is not allowed for MPEv2 {env!r}; allowed: {list(mpev2.DOMAINS)}")
+        config = mpev2_eval_env_config(agent, env, domain)
+        return (lambda: mpev2.MPEv2Env(config)), env, domain
+    target = agent.env if env is None else env
+    if domain is not None and not isinstance(domain, (str, Mapping)):
+        raise ValueError(
+            f"domain={domain!r} is not allowed; allowed: a domain name (str), a mapping of env-config entries, "
+            "or None (the training env config)"
+        )
+    probe = make_env(target, agent.env_config, where="env")
+    try:
+        info = inspect_env(probe)
+    finally:
+        if hasattr(probe, "close"):
+            probe.close()
+    config = evaluation_env_config(agent.env_config, info, flicker_fusion=agent.flicker_fusion is not None)
+    if isinstance(domain, str):
+        config[DOMAIN_KEY] = domain
+    elif domain is not None:
+        config.update(domain)
+    env_label = target if isinstance(target, str) else getattr(target, "__name__", repr(target))
+    if domain is None:
+        domain_label = "training"
+    elif isinstance(domain, str):
+        domain_label = domain
+    else:
+        domain_label = ",".join(f"{k}={v}" for k, v in sorted(domain.items()))
+    return (lambda: make_env(target, config, where="env")), env_label, domain_label
+
+
 def mpev2_eval_env_config(checkpoint: Team, env: str, domain: str) -> dict[str, Any]:
     """The ``MPEv2Env`` config :func:`evaluate` uses: ``env``, ``domain``, the evaluation window and the
     checkpoint's ``SHAPE_ENV_CONFIG_KEYS``; ``ValueError`` if it was trained on another MPEv2 env."""
@@ -159,7 +216,7 @@ def dropout_spec(agent: TrainedAgent, env: Any) -> FlickerFusionSpec:
 
 def _play(
     agent: TrainedAgent,
-    env_config: dict[str, Any],
+    make: Callable[[], Any],
     *,
     episodes: int,
     seed: int,
@@ -167,7 +224,7 @@ def _play(
     dropout: Mapping[str, Any] | None = None,
     frames: list[np.ndarray] | None = None,
 ) -> list[float]:
-    env = mpev2.MPEv2Env(env_config)
+    env = make()
     try:
         if obs_transform is None and dropout is not None:
             obs_transform = dropout_spec(agent, env).obs_transform(env, **dropout)
@@ -181,8 +238,8 @@ def _play(
 
 def evaluate(
     checkpoint: Team,
-    env: str,
-    domain: str,
+    env: EnvArg,
+    domain: DomainArg,
     episodes: int = 15,
     seed: int | None = None,
     *,
@@ -190,8 +247,8 @@ def evaluate(
     dropout: Mapping[str, Any] | None = None,
 ) -> EvalResult:
     """Evaluate a team (a checkpoint path, a live QMIX algorithm or a :class:`TrainedAgent`) on
-    MPEv2 ``env`` in ``domain`` (see the module docstring; ``seed=None``: the team's default,
-    :func:`rllib_ff.rollout.evaluation_seed` of its training seed).
+    ``env`` in ``domain`` (:func:`evaluation_env`; see the module docstring; ``seed=None``: the
+    team's default, :func:`rllib_ff.rollout.evaluation_seed` of its training seed).
 
     ``obs_transform`` replaces FlickerFusion's own evaluation dropout (e.g. ``lambda obs, rng: obs``:
     none at all). ``dropout`` instead picks another rule of the team's spec (:func:`dropout_spec`):
@@ -199,26 +256,29 @@ def evaluate(
     ``{"explore": True}`` for the training draw (``scripts/evaluate.py --dropout``).
     """
     agent = _agent(checkpoint)
-    env_config = mpev2_eval_env_config(agent, env, domain)
+    make, env_label, domain_label = evaluation_env(agent, env, domain)
     seed = _seed(agent, seed)
-    returns = _play(agent, env_config, episodes=episodes, seed=seed, obs_transform=obs_transform, dropout=dropout)
-    return EvalResult(env, domain, seed, returns, n_params=count_parameters(agent.module))
+    returns = _play(agent, make, episodes=episodes, seed=seed, obs_transform=obs_transform, dropout=dropout)
+    return EvalResult(env_label, domain_label, seed, returns, n_params=count_parameters(agent.module))
 
 
-def evaluate_random(checkpoint: Team, env: str, domain: str, episodes: int = 15, seed: int | None = None) -> EvalResult:
+def evaluate_random(
+    checkpoint: Team, env: EnvArg, domain: DomainArg, episodes: int = 15, seed: int | None = None
+) -> EvalResult:
     """The uniform-random team (:class:`~rllib_ff.rollout.UniformRandomPolicy`, actions seeded with
     ``seed``) on exactly the episodes :func:`evaluate` plays for this team (same default ``seed``):
     the same env settings and reset seeds ``seed + i``, so the two results pair episode by episode
     (:func:`paired_difference`). ``n_params`` is 0."""
     agent = _agent(checkpoint)
-    env_config = mpev2_eval_env_config(agent, env, domain)
+    make, env_label, domain_label = evaluation_env(agent, env, domain)
     seed = _seed(agent, seed)
-    e = mpev2.MPEv2Env(env_config)
+    e = make()
     try:
         returns = run_episodes(UniformRandomPolicy(e.get_action_space, seed=seed), e, episodes=episodes, seed=seed)
     finally:
-        e.close()
-    return EvalResult(env, domain, seed, returns, n_params=0)
+        if hasattr(e, "close"):
+            e.close()
+    return EvalResult(env_label, domain_label, seed, returns, n_params=0)
 
 
 @dataclass(frozen=True)
@@ -265,12 +325,21 @@ def render_episode(
     agent = _agent(checkpoint)
     env_config = {**mpev2_eval_env_config(agent, env, domain), "render_mode": "rgb_array"}
     frames: list[np.ndarray] = []
-    _play(agent, env_config, episodes=1, seed=_seed(agent, seed), obs_transform=obs_transform, frames=frames)
+    _play(
+        agent,
+        lambda: mpev2.MPEv2Env(env_config),
+        episodes=1,
+        seed=_seed(agent, seed),
+        obs_transform=obs_transform,
+        frames=frames,
+    )
     return write_animation(frames, path, fps=fps)
 
 
 __all__ = [
     "SHAPE_ENV_CONFIG_KEYS",
+    "DomainArg",
+    "EnvArg",
     "EvalResult",
     "PairedDifference",
     "Team",
@@ -280,6 +349,7 @@ __all__ = [
     "dropout_spec",
     "evaluate",
     "evaluate_random",
+    "evaluation_env",
     "load_agent_module",
     "load_trained_agent",
     "mpev2_eval_env_config",

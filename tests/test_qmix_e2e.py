@@ -43,7 +43,7 @@ from rllib_ff.examples.coop_env import OPTIMAL_RETURN, PAYOFF_2B, REWARD_2A
 from rllib_ff.experiment import build_config
 from rllib_ff.qmix.constants import AGENT_MODULE, EPSILON, NUM_TARGET_UPDATES
 from rllib_ff.qmix.qmix import TEAM_RETURNS, piecewise_linear
-from rllib_ff.rollout import RecurrentModulePolicy, run_episodes
+from rllib_ff.rollout import EVAL_SEED_OFFSET, RecurrentModulePolicy, run_episodes
 from rllib_ff.run_folder import save_checkpoint
 
 NUM_CPUS = 2
@@ -121,6 +121,11 @@ def test_two_step_game_follows_contract_and_pays_the_matrix() -> None:
     assert max(play(env, (a, b), (c, d))[0] for a in (0, 1) for b in (0, 1) for c in (0, 1) for d in (0, 1)) == 8
     with pytest.raises(ValueError, match="unknown key"):
         TwoStepGame({"payoff": 1})
+    with pytest.raises(ValueError, match=r"'domain'='ood3' is not allowed; allowed: \['in_domain', 'swapped'\]"):
+        TwoStepGame({"domain": "ood3"})
+    # The swapped domain: agent 0's first choice leads to the other state.
+    swapped = TwoStepGame({"domain": "swapped"})
+    assert play(swapped, (0, 1), (0, 1))[0] == 8 and play(swapped, (1, 1), (0, 1))[0] == REWARD_2A
     with pytest.raises(RuntimeError, match="reset"):
         env.step({"agent_0": 0, "agent_1": 0})
 
@@ -162,6 +167,46 @@ def train_two_step(mixer: str, seed: int = SEED) -> list[float]:
 @pytest.mark.slow
 def test_qmix_finds_the_two_step_optimum(ray_session: None) -> None:
     assert train_two_step("qmix") == [OPTIMAL_RETURN] * 2
+
+
+@pytest.mark.slow
+def test_evaluate_a_contract_env_in_and_out_of_domain(ray_session: None, tmp_path: Path) -> None:
+    """rllib_ff.evaluate on a user env (the example, not MPEv2): in-domain (None: the training env
+    and config) and out of domain (a domain name, or the same as env-config entries), from the live
+    algorithm and from its checkpoint, with the same returns and labels; the team that learned to
+    go to 2B lands in 2A when agent 0's choice is swapped."""
+    from rllib_ff.run_folder import save_checkpoint
+
+    config = (
+        QMIXConfig()
+        .environment(TwoStepGame)
+        .env_runners(num_env_runners=0, num_envs_per_env_runner=8)
+        .training(mixer="qmix", **TWO_STEP_TRAINING)
+        .evaluation(evaluation_duration=2)
+        .debugging(seed=SEED)
+    )
+    algo = config.build_algo()
+    try:
+        for _ in range(TWO_STEP_ITERATIONS):
+            algo.train()
+        live = {d: rllib_ff.evaluate(algo, None, d, episodes=2) for d in (None, "swapped")}
+        checkpoint = save_checkpoint(algo, tmp_path / "checkpoint")
+    finally:
+        algo.stop()
+    assert live[None].returns == [OPTIMAL_RETURN] * 2 and live["swapped"].returns == [REWARD_2A] * 2
+    assert (live[None].env, live[None].domain, live["swapped"].domain) == ("TwoStepGame", "training", "swapped")
+    assert live[None].seed == SEED + EVAL_SEED_OFFSET
+    saved = {
+        None: rllib_ff.evaluate(checkpoint, None, None, episodes=2),
+        "swapped": rllib_ff.evaluate(checkpoint, TwoStepGame, {"domain": "swapped"}, episodes=2),
+    }
+    for domain, res in saved.items():
+        assert res.returns == live[domain].returns and res.seed == live[domain].seed, domain
+    assert saved["swapped"].domain == "domain=swapped"
+    with pytest.raises(ValueError, match="allowed: a domain name"):
+        rllib_ff.evaluate(checkpoint, None, 3, episodes=1)
+    with pytest.raises(ValueError, match=r"allowed: \['in_domain', 'swapped'\]"):
+        rllib_ff.evaluate(checkpoint, TwoStepGame, "ood3", episodes=1)
 
 
 @pytest.mark.slow

@@ -27,7 +27,7 @@ Game (Rashid et al. 2018, section 6.1)
 Two agents, ``Discrete(2)`` actions each, a fully cooperative team reward, two steps:
 
 1. State 1, reward 0. Agent 0's action picks the next state: 0 -> state 2A, 1 -> state 2B
-   (agent 1's action does not matter).
+   (agent 1's action does not matter; in the ``"swapped"`` domain, 0 -> 2B and 1 -> 2A).
 2. State 2A pays 7 whatever the agents do; state 2B pays ``PAYOFF_2B[a0][a1]`` =
    ``[[0, 1], [1, 8]]``. Then the episode terminates.
 
@@ -69,7 +69,7 @@ import numpy as np
 from mpev2.spaces import entity_observation_space
 from ray.rllib.env.multi_agent_env import MultiAgentEnv
 
-from rllib_ff.contract import TEAM_RETURN, Keys
+from rllib_ff.contract import DOMAIN_KEY, TEAM_RETURN, Keys
 
 AGENTS = ("agent_0", "agent_1")
 N_ACTIONS = 2
@@ -80,6 +80,11 @@ REWARD_2A = 7.0
 PAYOFF_2B = ((0.0, 1.0), (1.0, 8.0))
 #: The best team return (2B, both agents play 1).
 OPTIMAL_RETURN = 8.0
+#: The game's domains (env-config key ``"domain"``): as the paper, and with agent 0's first choice
+#: swapped (0 -> state 2B, 1 -> state 2A), a test-time shift a team trained in the first never saw:
+#: its greedy policy then lands in 2A (return 7). The example of an out-of-domain evaluation.
+SWAPPED = "swapped"
+DOMAINS = ("in_domain", SWAPPED)
 
 
 _N_ROWS = len(AGENTS) + 1
@@ -87,16 +92,23 @@ _N_FEATURES = len(TYPE_NAMES) + len(AGENTS) + 3
 
 
 class TwoStepGame(MultiAgentEnv):
-    """The QMIX paper's two-step game (see the module docstring). ``config`` takes no keys."""
+    """The QMIX paper's two-step game (see the module docstring). ``config`` takes one optional key,
+    ``"domain"`` (:data:`DOMAINS`)."""
 
     entity_type_names = TYPE_NAMES
     n_train = {"agent": len(AGENTS), "state": 1}
 
     def __init__(self, config: Mapping[str, Any] | None = None) -> None:
         super().__init__()
-        unknown = sorted(set(config or {}))
+        config = dict(config or {})
+        unknown = sorted(set(config) - {DOMAIN_KEY})
         if unknown:
-            raise ValueError(f"TwoStepGame config: unknown key(s) {unknown}; allowed: []")
+            raise ValueError(f"TwoStepGame config: unknown key(s) {unknown}; allowed: [{DOMAIN_KEY!r}]")
+        self.domain = config.get(DOMAIN_KEY, DOMAINS[0])
+        if self.domain not in DOMAINS:
+            raise ValueError(
+                f"TwoStepGame config {DOMAIN_KEY!r}={self.domain!r} is not allowed; allowed: {list(DOMAINS)}"
+            )
         space = entity_observation_space(
             _N_ROWS, _N_FEATURES, n_types=len(TYPE_NAMES), n_actions=N_ACTIONS, low=0.0, high=1.0
         )
@@ -155,7 +167,8 @@ class TwoStepGame(MultiAgentEnv):
         acts = {aid: int(action_dict[aid]) for aid in AGENTS}
         if self._t == 0:
             reward = 0.0
-            self._state = STATE_2A if acts[AGENTS[0]] == 0 else STATE_2B
+            to_2b = acts[AGENTS[0]] == (0 if self.domain == SWAPPED else 1)
+            self._state = STATE_2B if to_2b else STATE_2A
         else:
             reward = REWARD_2A if self._state == STATE_2A else PAYOFF_2B[acts[AGENTS[0]]][acts[AGENTS[1]]]
         self._t += 1

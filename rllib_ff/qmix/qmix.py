@@ -49,7 +49,7 @@ from ray.rllib.utils.metrics import (
     TIMERS,
 )
 
-from rllib_ff.contract import make_env
+from rllib_ff.contract import DOMAIN_KEY, make_env
 from rllib_ff.env_runner import sync_reset_seeds
 from rllib_ff.qmix.config import BACKBONE_MIXERS, MIXER_ACTIVATIONS, QMIXBaseConfig, policy_mapping_fn
 from rllib_ff.qmix.constants import (
@@ -70,8 +70,6 @@ from rllib_ff.qmix.episodes import episode_to_arrays, team_return
 from rllib_ff.qmix.replay import EpisodeReplayBuffer
 from rllib_ff.rollout import EVAL_SEED_OFFSET, RecurrentModulePolicy, evaluation_seed, run_episodes
 
-#: The env-config key ``QMIX.evaluate(domain=...)`` sets (the env's domain, e.g. MPEv2's OOD benchmarks).
-DOMAIN_KEY = "domain"
 QMIX_STATE = "qmix"
 TEAM_RETURNS = "team_returns"
 SAMPLE_TAG = "qmix_sample"
