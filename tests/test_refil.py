@@ -269,7 +269,7 @@ def test_flex_imagined_mixing_attends_each_group(dims) -> None:
 
 # ---------------------------------------------------------------------------- loss
 def loss_and_grads(learner: Any, batch: dict[str, np.ndarray]) -> tuple[dict[str, float], dict[str, torch.Tensor]]:
-    loss, stats = learner._loss(learner.with_refil_groups(batch))
+    loss, stats = learner._loss(learner.prepare_batch(batch))
     params = {
         f"{mid}.{k}": p
         for mid in (AGENT_MODULE, MIXER_MODULE)
@@ -314,7 +314,13 @@ def test_new_groups_every_batch(dims) -> None:
     assert not np.array_equal(first, second)
     assert learner.with_refil_groups(batch) is not batch
     off = make_config(**ATTENTION).build_learner()
-    assert off.with_refil_groups(batch) is batch  # REFIL off: nothing added
+    assert off.prepare_batch(batch) is batch  # REFIL off: QMIX's learner adds nothing
+    # REFIL's learner is its own class over QMIX's, chosen by the config.
+    from rllib_ff.qmix.torch.qmix_torch_learner import QMIXTorchLearner
+    from rllib_ff.qmix.torch.refil_torch_learner import REFILTorchLearner
+
+    assert type(learner) is REFILTorchLearner and isinstance(learner, QMIXTorchLearner)
+    assert type(off) is QMIXTorchLearner
 
 
 # ---------------------------------------------------------------------------- config

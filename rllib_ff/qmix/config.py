@@ -429,6 +429,10 @@ class QMIXBaseConfig(AlgorithmConfig):
 
     @override(AlgorithmConfig)
     def get_default_learner_class(self) -> type:
+        if self.refil_lambda is not None:  # REFIL's learner adds its imagined loss to QMIX's
+            from rllib_ff.qmix.torch.refil_torch_learner import REFILTorchLearner
+
+            return REFILTorchLearner
         from rllib_ff.qmix.torch.qmix_torch_learner import QMIXTorchLearner
 
         return QMIXTorchLearner

@@ -4,8 +4,8 @@ The algorithm calls, via ``LearnerGroup.foreach_learner``:
 
 - ``update_from_arrays(batch)`` with a replay batch of joint episode arrays (see
   ``rllib_ff.qmix.episodes``); the framework learner implements ``_update_from_arrays``;
-- with ``refil_lambda`` set, every batch first gets new random entity groups
-  (:meth:`QMIXLearner.with_refil_groups`, numpy; see :mod:`rllib_ff.qmix.refil`);
+- every batch first goes through :meth:`QMIXLearner.prepare_batch` (REFIL's learner,
+  :class:`rllib_ff.qmix.refil_learner.REFILLearner`, adds new random entity groups there);
 - ``after_gradient_based_update(timesteps=...)`` (RLlib's hook) once after a training step's
   ``num_updates_per_iteration`` updates, as RLlib's own ``Learner.update`` calls it after its
   minibatch updates, with ``NUM_EPISODES_LIFETIME`` (episodes added to the replay) and
@@ -27,12 +27,7 @@ from ray.rllib.core.rl_module.apis import TargetNetworkAPI
 from ray.rllib.utils.annotations import override
 from ray.rllib.utils.metrics import ALL_MODULES, NUM_EPISODES_LIFETIME
 
-import rllib_ff.qmix.refil as refil
 from rllib_ff.qmix.constants import NUM_UPDATES
-from rllib_ff.qmix.episodes import EpisodeCols as C
-
-#: Mixed into the seed of REFIL's group draws (a stream of its own).
-REFIL_SEED_TAG = 0x2EF1
 
 
 class QMIXLearner(Learner):
@@ -60,25 +55,16 @@ class QMIXLearner(Learner):
 
     def update_from_arrays(self, batch: dict[str, np.ndarray]) -> dict[str, Any]:
         """One gradient step on a batch of joint episodes; returns the reduced metrics."""
-        self._update_from_arrays(self.with_refil_groups(batch))
+        self._update_from_arrays(self.prepare_batch(batch))
         self.metrics.log_value((ALL_MODULES, NUM_UPDATES), 1, reduce="sum")
         return self.metrics.reduce()
 
     def _update_from_arrays(self, batch: dict[str, np.ndarray]) -> None:
         raise NotImplementedError
 
-    def with_refil_groups(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """``batch`` plus REFIL's group arrays (:func:`rllib_ff.qmix.refil.refil_inputs`, new groups
-        for every batch) when ``refil_lambda`` is set; ``batch`` itself otherwise."""
-        if self.config.refil_lambda is None or refil.IN_GROUP in batch:
-            return batch
-        rng = getattr(self, "_refil_rng", None)
-        if rng is None:
-            # Its own stream of the run's seed (fresh entropy when unseeded); not checkpointed.
-            seed = None if self.config.seed is None else [int(self.config.seed), REFIL_SEED_TAG]
-            rng = self._refil_rng = np.random.default_rng(seed)
-        group_a = refil.draw_groups(rng, *batch[C.STATE_MASK].shape[::2])
-        return {**batch, **refil.refil_inputs(batch, group_a)}
+    def prepare_batch(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The replay batch as this learner's loss reads it (QMIX: as it is; REFIL adds its groups)."""
+        return batch
 
     def update_target_networks(self) -> None:
         """Copy every main network into its target network."""

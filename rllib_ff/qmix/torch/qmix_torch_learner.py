@@ -20,12 +20,8 @@ agent appearing at t starts from a fresh GRU state and absent agents contribute 
 ``"reference"`` every agent slot is unrolled from step 0 on zero observations where absent and
 mixed at every step (:func:`every_slot`).
 
-REFIL (``refil_lambda`` set; :mod:`rllib_ff.qmix.refil`): the live Q-values of the full view and of
-the two imagined views come from one stacked packed unroll; the imagined ``Q_tot`` mixes every
-active agent's in-group and out-group Q (``MixerModule.mix_imagined``, group-restricted states for
-``w1``) and is regressed on the same target ``y_t``; the loss is ``(1 - lambda) * TD + lambda *
-imagined TD`` (metrics ``td_loss``, ``refil_imagined_loss``, ``loss``). The target networks never
-imagine.
+REFIL (``refil_lambda`` set) adds its imagined loss in its own learner over this one:
+:mod:`rllib_ff.qmix.torch.refil_torch_learner`.
 
 Work: only the slots up to the last one present in the batch are unrolled and mixed, and of
 those only the steps an agent is present (each (episode, slot) span packed from its entry
@@ -39,6 +35,7 @@ RLlib's seeding switches on (:mod:`rllib_ff.torch_settings`).
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -48,13 +45,10 @@ from ray.rllib.utils.annotations import override
 from ray.rllib.utils.metrics import ALL_MODULES
 from ray.rllib.utils.torch_utils import clip_gradients, compute_global_norm
 
-import rllib_ff.qmix.refil as refil
 from rllib_ff.contract import Keys
 from rllib_ff.modules import (
     HIDDEN_STATE,
     QF_PREDS,
-    QF_PREDS_IN,
-    QF_PREDS_OUT,
     QF_TARGET_PREDS,
     RESETS,
 )
@@ -64,7 +58,6 @@ from rllib_ff.qmix.constants import (
     LOSS,
     MIXER_MODULE,
     Q_TOT_MEAN,
-    REFIL_IM_LOSS,
     TARGET_MEAN,
     TD_LOSS,
 )
@@ -72,6 +65,21 @@ from rllib_ff.qmix.episodes import EpisodeCols as C
 from rllib_ff.qmix.qmix_learner import QMIXLearner
 from rllib_ff.qmix.torch.allocator import keep_freed_memory
 from rllib_ff.torch_settings import skip_empty_tensor_fill
+
+
+class TD(NamedTuple):
+    """QMIX's TD terms of one batch (:meth:`QMIXTorchLearner._td`): the loss, the targets ``y_t``
+    ``[B, T]``, the mask of the loss's steps and its sum (at least 1), the mixer's state input, the
+    active agents, the actions taken, and the metrics."""
+
+    loss: torch.Tensor
+    targets: torch.Tensor
+    mask: torch.Tensor
+    denom: torch.Tensor
+    state: torch.Tensor
+    active: torch.Tensor
+    actions: torch.Tensor
+    stats: dict[str, float]
 
 
 class QMIXTorchLearner(QMIXLearner, TorchLearner):
@@ -194,41 +202,27 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
         q = out[QF_PREDS]
         return q.reshape(bsz, n, t1, -1).transpose(1, 2)
 
-    def _agent_q_imagined(self, b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
-        """REFIL: live per-agent Q-values of the full, in-group and out-group views, each ``[B, T+1, N, A]``
-        (zero where absent), packed as :meth:`_agent_q`; None when no agent is present."""
-        packing = _packing(b[C.PRESENT])
-        if packing is None:
-            if bool(b[C.PRESENT].any()):
-                raise ValueError("REFIL needs every (episode, agent slot) present in one contiguous span")
-            return None
-        flat, batch_sizes = packing
-        obs, unpack = _packed_obs(b, flat)
-        in_group = _pick(b[refil.IN_GROUP], flat)
-        out = self.module[AGENT_MODULE].compute_q_values_imagined_packed(obs, batch_sizes, in_group)
-        return unpack(out[QF_PREDS]), unpack(out[QF_PREDS_IN]), unpack(out[QF_PREDS_OUT])
+    def _batch(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        """The replay batch as the loss reads it: tensors of the used slots (see :meth:`_tensors`)."""
+        return self._tensors(batch)
 
     def _loss(self, batch: dict[str, np.ndarray]) -> tuple[torch.Tensor, dict[str, float]]:
-        """The batch's loss (QMIX's TD loss; with ``refil_lambda``, REFIL's combination) and its metrics."""
-        # The used slots only (see _tensors): the mixer treats the slots after them as absent.
-        b = self._tensors(batch)
-        lam = self.config.refil_lambda
-        if lam is not None:
-            n_used = b[C.PRESENT].shape[2]
-            for key in (refil.IN_GROUP, refil.AGENT_GROUP):
-                b[key] = b[key][:, :, :n_used]
-        mixer = self.module[MIXER_MODULE]
+        """The batch's QMIX TD loss and its metrics."""
+        b = self._batch(batch)
         # Steps with an agent that acts: the loss's steps under either absent-agent rule.
         acting = b[C.ACTIVE].bool()[:, :-1].any(-1)
         if self.config.absent_agents == "reference":
             b = every_slot(b, self.config.env_info().n_agents)
+        q, q_target = self._agent_q_pair(b)  # [B, T+1, n, A] each
+        td = self._td(b, q, q_target, acting)
+        stats = {**td.stats, LOSS: td.stats[TD_LOSS]}
+        return td.loss, stats
+
+    def _td(self, b: dict[str, torch.Tensor], q: torch.Tensor, q_target: torch.Tensor, acting: torch.Tensor) -> TD:
+        """QMIX's TD terms of batch ``b`` from the live and target per-agent Q-values (``[B, T+1, n, A]``)."""
+        mixer = self.module[MIXER_MODULE]
         active = b[C.ACTIVE].bool()
         actions = b[C.ACTIONS].long()
-        imagined = self._agent_q_imagined(b) if lam is not None else None
-        if imagined is None:
-            q, q_target = self._agent_q_pair(b)  # [B, T+1, n, A] each
-        else:
-            q, q_target = imagined[0], self._agent_q(b, target=True)
         with torch.no_grad():
             q_next_target = q_target[:, 1:]
             if self.config.double_q:
@@ -250,40 +244,13 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
             targets = reward + self.config.gamma * not_done * next_tot
         mask = (b[C.FILLED].bool() & acting).float()
         denom = mask.sum().clamp(min=1.0)
-        td = (q_tot - targets) * mask
-        td_loss = (td**2).sum() / denom
-        loss = td_loss
+        td_loss = (((q_tot - targets) * mask) ** 2).sum() / denom
         stats = {
             TD_LOSS: float(td_loss.detach()),
             Q_TOT_MEAN: float((q_tot.detach() * mask).sum() / denom),
             TARGET_MEAN: float((targets * mask).sum() / denom),
         }
-        if lam is not None:
-            if imagined is None:
-                im_loss = td_loss.new_zeros(())
-            else:
-                # Imagined Q_tot against the same target: every agent's in- and out-group Q mixed,
-                # the hypernetwork's w1 rows from the entities of the group each imagined Q saw.
-                groups = mixer.imagined_groups(
-                    b[refil.GROUP],
-                    b[refil.AGENT_GROUP][:, :-1],
-                    b[C.STATE][:, :-1],
-                    b[C.STATE_MASK][:, :-1],
-                    chosen.shape[-1],
-                )
-                pick = actions.unsqueeze(-1)
-                im_tot = mixer.mix_imagined(
-                    imagined[1][:, :-1].gather(-1, pick).squeeze(-1),
-                    imagined[2][:, :-1].gather(-1, pick).squeeze(-1),
-                    state[:, :-1],
-                    active[:, :-1],
-                    **groups,
-                )
-                im_loss = (((im_tot - targets) * mask) ** 2).sum() / denom
-            loss = refil.combine_losses(td_loss, im_loss, float(lam))
-            stats[REFIL_IM_LOSS] = float(im_loss.detach())
-        stats[LOSS] = float(loss.detach())
-        return loss, stats
+        return TD(td_loss, targets, mask, denom, state, active, actions, stats)
 
     def _update_from_arrays(self, batch: dict[str, np.ndarray]) -> None:
         loss, stats = self._loss(batch)
