@@ -93,7 +93,8 @@ def checkpoints(trial_dir: Path) -> dict[str, float]:
 
 @pytest.mark.long
 def test_sweep_killed_and_resumed_keeps_finished_trials(tmp_path: Path) -> None:
-    config = write_config(tmp_path / "sweep.yaml", [3e-4, 5e-4, 1e-3], budget=LONG_BUDGET)
+    # Two trials, one at a time: the first finishes, the second is killed with a checkpoint and resumed.
+    config = write_config(tmp_path / "sweep.yaml", [3e-4, 5e-4], budget=LONG_BUDGET)
     storage, name = tmp_path / "storage", "killme"
     experiment = storage / name
     log = open(tmp_path / "first.log", "w")
@@ -129,7 +130,7 @@ def test_sweep_killed_and_resumed_keeps_finished_trials(tmp_path: Path) -> None:
     )
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     after = trials(experiment)
-    assert len(after) == 3
+    assert len(after) == 2
     final = experiment_state(experiment)
     assert {status for status, _ in final.values()} == {"TERMINATED"}
     for t, rows in after.items():
@@ -146,7 +147,7 @@ def test_sweep_killed_and_resumed_keeps_finished_trials(tmp_path: Path) -> None:
     for t, ckpts in finished_checkpoints.items():
         assert checkpoints(dirs[t]) == ckpts, f"finished trial {t} was run again"
     summary = json.loads((experiment / "summary.json").read_text())
-    assert len(summary["trials"]) == 3 and not any(r["error"] for r in summary["trials"])
+    assert len(summary["trials"]) == 2 and not any(r["error"] for r in summary["trials"])
     for trial in after:  # Tune's CSV and TensorBoard logs per trial
         assert (experiment / trial / "progress.csv").exists()
         assert list((experiment / trial).glob("events.out.tfevents*"))

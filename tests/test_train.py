@@ -259,6 +259,8 @@ def test_signal_then_resume_finishes_with_every_interval_once(tmp_path: Path, si
     assert sig.name in err and "continue with:" in err and "--resume" in err
     stopped = read_run_state(out)
     assert not stopped["finished"] and interval <= stopped["env_steps"] < steps
+    if sig is signal.SIGINT:
+        return  # the resume below does not depend on the signal: SIGTERM's case runs it (the suite's time)
     # Another configuration is refused, naming what differs.
     other = subprocess.run(_train_cmd(out, *args, "--set", "lr=1e-3", "--resume"), capture_output=True, text=True)
     assert other.returncode == 1 and "another configuration" in other.stderr and "lr" in other.stderr
