@@ -33,7 +33,7 @@ from ray.rllib.core import COMPONENT_LEARNER, COMPONENT_LEARNER_GROUP, COMPONENT
 from ray.rllib.core.rl_module.rl_module import RLModule
 from ray.rllib.utils.checkpoints import Checkpointable
 
-from rllib_ff.contract import inspect_env, make_env
+from rllib_ff.contract import read_env_info
 from rllib_ff.flicker_fusion import MODEL_CONFIG_KEY, FlickerFusionSpec
 from rllib_ff.qmix.constants import AGENT_MODULE
 
@@ -115,12 +115,7 @@ def _legacy_spec(config: Mapping[str, Any]) -> FlickerFusionSpec | None:
     settings = config.get("flicker_fusion_config") or {}
     if not settings.get("enabled"):
         return None
-    env = make_env(config.get("env"), config.get("env_config"))
-    try:
-        info = inspect_env(env, n_train=config.get("n_train"))
-    finally:
-        if hasattr(env, "close"):
-            env.close()
+    info = read_env_info(config.get("env"), config.get("env_config"), n_train=config.get("n_train"))
     return FlickerFusionSpec.build(info, settings)
 
 

@@ -234,6 +234,23 @@ def env_intra_max(env: Any, names: Sequence[str]) -> tuple[int, ...]:
     return tuple(int(v) for v in per_type(value, names, what="intra_max"))
 
 
+def read_env_info(
+    env: Any,
+    env_config: Mapping | None,
+    *,
+    n_train: Mapping[str, int] | Sequence[int] | None = None,
+    where: str = "env",
+) -> EnvInfo:
+    """The :class:`EnvInfo` of ``env`` (a registered id or a class, :func:`make_env`) built with
+    ``env_config``: one env made, checked (:func:`inspect_env`) and closed."""
+    made = make_env(env, env_config, where=where)
+    try:
+        return inspect_env(made, n_train=n_train)
+    finally:
+        if hasattr(made, "close"):
+            made.close()
+
+
 def evaluation_env_config(
     env_config: Mapping[str, Any] | None, info: EnvInfo, *, flicker_fusion: bool = False
 ) -> dict[str, Any]:
@@ -324,6 +341,7 @@ __all__ = [
     "inspect_env",
     "make_env",
     "per_type",
+    "read_env_info",
     "register_env_family",
     "resolve_n_train",
     "unwrap_env",

@@ -43,7 +43,7 @@ from ray.rllib.algorithms.algorithm import Algorithm
 from ray.rllib.core.rl_module.rl_module import RLModule
 
 from rllib_ff.checkpoints import TrainedAgent, agent_module_path, load_agent_module, load_trained_agent
-from rllib_ff.contract import DOMAIN_KEY, evaluation_env_config, inspect_env, make_env
+from rllib_ff.contract import DOMAIN_KEY, evaluation_env_config, inspect_env, make_env, read_env_info
 from rllib_ff.flicker_fusion import FlickerFusionSpec
 from rllib_ff.qmix.constants import AGENT_MODULE
 from rllib_ff.rollout import ObsTransform, RecurrentModulePolicy, UniformRandomPolicy, evaluation_seed, run_episodes
@@ -155,29 +155,21 @@ def evaluation_env(team: Team, env: EnvArg, domain: DomainArg) -> tuple[Callable
         config = mpev2_eval_env_config(agent, env, domain)
         return (lambda: mpev2.MPEv2Env(config)), env, domain
     target = agent.env if env is None else env
-    if domain is not None and not isinstance(domain, (str, Mapping)):
+    info = read_env_info(target, agent.env_config)
+    config = evaluation_env_config(agent.env_config, info, flicker_fusion=agent.flicker_fusion is not None)
+    if domain is None:
+        domain_label = "training"
+    elif isinstance(domain, str):
+        config[DOMAIN_KEY] = domain_label = domain
+    elif isinstance(domain, Mapping):
+        config.update(domain)
+        domain_label = ",".join(f"{k}={v}" for k, v in sorted(domain.items()))
+    else:
         raise ValueError(
             f"domain={domain!r} is not allowed; allowed: a domain name (str), a mapping of env-config entries, "
             "or None (the training env config)"
         )
-    probe = make_env(target, agent.env_config, where="env")
-    try:
-        info = inspect_env(probe)
-    finally:
-        if hasattr(probe, "close"):
-            probe.close()
-    config = evaluation_env_config(agent.env_config, info, flicker_fusion=agent.flicker_fusion is not None)
-    if isinstance(domain, str):
-        config[DOMAIN_KEY] = domain
-    elif domain is not None:
-        config.update(domain)
     env_label = target if isinstance(target, str) else getattr(target, "__name__", repr(target))
-    if domain is None:
-        domain_label = "training"
-    elif isinstance(domain, str):
-        domain_label = domain
-    else:
-        domain_label = ",".join(f"{k}={v}" for k, v in sorted(domain.items()))
     return (lambda: make_env(target, config, where="env")), env_label, domain_label
 
 

@@ -57,7 +57,7 @@ from ray.rllib.core.rl_module.multi_rl_module import MultiRLModule, MultiRLModul
 from ray.rllib.core.rl_module.rl_module import RLModule, RLModuleSpec
 from ray.rllib.utils.metrics import ENV_RUNNER_RESULTS, NUM_ENV_STEPS_SAMPLED, NUM_ENV_STEPS_SAMPLED_LIFETIME
 
-from rllib_ff.contract import Keys, inspect_env
+from rllib_ff.contract import Keys, read_env_info
 from rllib_ff.env_runner import FreshEpisodeEnvRunner, root_entropy
 from rllib_ff.flicker_fusion import FlickerFusionSpec
 from rllib_ff.rollout import run_episodes
@@ -163,11 +163,8 @@ def flicker_fusion_spec(
     """FlickerFusion's spec on MPEv2 ``env_name`` built with ``env_config`` (its slot layout, so
     ``max_entities`` counts; ``N_train`` and cap tables; ``mode``; the default per-episode training
     draw), as QMIX builds it."""
-    env = mpev2.MPEv2Env({**dict(env_config or {}), _CFG_ENV: env_name})
-    try:
-        spec = FlickerFusionSpec.build(inspect_env(env), {"enabled": True, "mode": mode})
-    finally:
-        env.close()
+    info = read_env_info(mpev2.MPEv2Env, {**dict(env_config or {}), _CFG_ENV: env_name})
+    spec = FlickerFusionSpec.build(info, {"enabled": True, "mode": mode})
     assert spec is not None
     return spec
 

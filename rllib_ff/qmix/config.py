@@ -72,7 +72,7 @@ from ray.rllib.utils.annotations import override
 
 from rllib_ff.connectors.entry_state import EntryState
 from rllib_ff.connectors.unbatch import UnbatchToIndividualItems
-from rllib_ff.contract import EnvInfo, check_spaces, evaluation_env_config, inspect_env, make_env
+from rllib_ff.contract import EnvInfo, check_spaces, evaluation_env_config, read_env_info
 from rllib_ff.env_runner import FreshEpisodeEnvRunner
 from rllib_ff.flicker_fusion import MODEL_CONFIG_KEY, FlickerFusionSpec
 from rllib_ff.modules import FLEX_QMIX, MixerModule, QMIXAgentModule
@@ -329,12 +329,7 @@ class QMIXBaseConfig(AlgorithmConfig):
         """:class:`EnvInfo` of the configured env (built once per env / env_config / n_train)."""
         key = repr((self.env, sorted((self.env_config or {}).items(), key=str), self.n_train))
         if self._env_info is None or self._env_info_key != key:
-            env = make_env(self.env, self.env_config, where="QMIXConfig.env")
-            try:
-                info = inspect_env(env, n_train=self.n_train)
-            finally:
-                if hasattr(env, "close"):
-                    env.close()
+            info = read_env_info(self.env, self.env_config, n_train=self.n_train, where="QMIXConfig.env")
             # A cache, not a setting: it may be refreshed on a frozen (built) config.
             object.__setattr__(self, "_env_info", info)
             object.__setattr__(self, "_env_info_key", key)

@@ -202,13 +202,9 @@ class QMIXTorchLearner(QMIXLearner, TorchLearner):
         q = out[QF_PREDS]
         return q.reshape(bsz, n, t1, -1).transpose(1, 2)
 
-    def _batch(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-        """The replay batch as the loss reads it: tensors of the used slots (see :meth:`_tensors`)."""
-        return self._tensors(batch)
-
     def _loss(self, batch: dict[str, np.ndarray]) -> tuple[torch.Tensor, dict[str, float]]:
         """The batch's QMIX TD loss and its metrics."""
-        b = self._batch(batch)
+        b = self._tensors(batch)
         # Steps with an agent that acts: the loss's steps under either absent-agent rule.
         acting = b[C.ACTIVE].bool()[:, :-1].any(-1)
         if self.config.absent_agents == "reference":

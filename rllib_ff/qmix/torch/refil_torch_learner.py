@@ -41,8 +41,8 @@ class REFILTorchLearner(REFILLearner, QMIXTorchLearner):
         out = self.module[AGENT_MODULE].compute_q_values_imagined_packed(obs, batch_sizes, in_group)
         return unpack(out[QF_PREDS]), unpack(out[QF_PREDS_IN]), unpack(out[QF_PREDS_OUT])
 
-    def _batch(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-        b = super()._batch(batch)
+    def _tensors(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        b = super()._tensors(batch)
         n_used = b[C.PRESENT].shape[2]  # the group arrays of the used slots, as every agent-axis array
         for key in (refil.IN_GROUP, refil.AGENT_GROUP):
             b[key] = b[key][:, :, :n_used]
@@ -50,7 +50,7 @@ class REFILTorchLearner(REFILLearner, QMIXTorchLearner):
 
     def _loss(self, batch: dict[str, np.ndarray]) -> tuple[torch.Tensor, dict[str, float]]:
         """``(1 - refil_lambda) * TD + refil_lambda * imagined TD`` of the batch and its metrics."""
-        b = self._batch(batch)
+        b = self._tensors(batch)
         acting = b[C.ACTIVE].bool()[:, :-1].any(-1)
         imagined = self._agent_q_imagined(b)
         if imagined is None:
